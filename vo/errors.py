@@ -1,0 +1,47 @@
+"""The project's one hierarchy of user-facing errors.
+
+The ``vo`` command prints any :class:`VOError` as one line and exits with a non-zero code; everything else is
+a bug and keeps its traceback. Errors about bad input name the file (or argument) and the reason.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class VOError(Exception):
+    """Base of every error the command line reports as one line."""
+
+    exit_code = 2
+
+
+class InputError(VOError, ValueError):
+    """Bad input data: a file that is missing, malformed or inconsistent.
+
+    Also a ``ValueError``, so library callers can catch either.
+    """
+
+    def __init__(self, reason: str, path: str | Path | None = None):
+        self.path = None if path is None else Path(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}" if self.path is not None else reason)
+
+
+class DegenerateGeometryError(VOError, ValueError):
+    """A geometric problem without a unique solution (parallel optical axes, coincident cameras, ...)."""
+
+
+class ConfigError(VOError, ValueError):
+    """An option or configuration value that cannot be honoured."""
+
+
+class CheckpointError(VOError):
+    """A checkpoint that is missing, corrupt, or incompatible with this version or config."""
+
+
+class SolverError(VOError, RuntimeError):
+    """The pose-graph optimiser failed; raised, never swallowed."""
+
+
+class OutputError(VOError, OSError):
+    """An output path that cannot be written."""
