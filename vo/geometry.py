@@ -90,7 +90,7 @@ def check_pose(T: Array, name: str = "T") -> None:
     check_finite(T, name)
     check_rotation(T[..., :3, :3], f"{name}[..., :3, :3]")
     bottom = torch.as_tensor(T[..., 3, :], dtype=torch.float64)
-    if float((bottom - bottom.new_tensor([0, 0, 0, 1])).abs().amax(initial=0.0) if bottom.numel() else 0.0) > 1e-9:
+    if bottom.numel() and float((bottom - bottom.new_tensor([0, 0, 0, 1])).abs().amax()) > 1e-9:
         raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
 
 
