@@ -12,7 +12,7 @@ frame into the normalised one (so predictions can be mapped back with its invers
 from __future__ import annotations
 
 import logging
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -27,7 +27,7 @@ PARALLEL_AXES_TOL = 1e-4
 MIN_EXTENT = 1e-9
 
 
-class Normalization(str, Enum):
+class Normalization(StrEnum):
     OBJECT = "object"
     SEQUENCE = "sequence"
 
