@@ -28,15 +28,23 @@ ORTHONORMAL_TOL = 1e-4
 
 
 def _numpy_in_torch(fn: Callable) -> Callable:
-    """Run a torch implementation on numpy inputs (as float64) and return numpy outputs."""
+    """Run a torch implementation on numpy inputs and return numpy outputs.
+
+    All-numpy calls compute in float64 and return numpy; a call with any tensor converts the numpy arguments to
+    that tensor's dtype and device and returns tensors.
+    """
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
         if not any(isinstance(a, np.ndarray) for a in args):
             return fn(*args, **kwargs)
+        ref = next((a for a in args if isinstance(a, torch.Tensor)), None)
+        if ref is not None:
+            targs = [torch.as_tensor(a, dtype=ref.dtype, device=ref.device) if isinstance(a, np.ndarray) else a
+                     for a in args]
+            return fn(*targs, **kwargs)
         targs = [torch.from_numpy(np.asarray(a, dtype=np.float64)) if isinstance(a, np.ndarray) else a for a in args]
-        out = fn(*targs, **kwargs)
-        return _to_numpy(out)
+        return _to_numpy(fn(*targs, **kwargs))
 
     return wrapper
 

@@ -22,8 +22,8 @@ from vo.rays import camera_centre_from_rays
 
 log = logging.getLogger(__name__)
 
-# Smallest eigenvalue of Σ(I − zzᵀ) per camera below which the optical axes count as parallel.
-PARALLEL_AXES_TOL = 1e-4
+# Smallest eigenvalue of Σ(I − zzᵀ) per camera below which the optical axes count as parallel (≈ 2° spread).
+PARALLEL_AXES_TOL = 1e-3
 MIN_EXTENT = 1e-9
 
 

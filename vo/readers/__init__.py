@@ -1,0 +1,136 @@
+"""Sequence readers: every supported input becomes one stream of :class:`vo.frames.Frame`.
+
+``open_sequence(path)`` detects the format from the file or folder (or takes it from ``format``) and returns a
+:class:`SequenceReader`: metadata (``name``, ``format``, ``intrinsics``, ``timestamps``, ``ground_truth``) known
+at once, images decoded one at a time while iterating. Formats, one module each:
+
+========  ==========================================================================================
+tum       TUM RGB-D folder: ``rgb.txt``, optional ``groundtruth.txt`` (nearest-timestamp association)
+kitti     KITTI odometry folder: ``calib.txt``, ``image_0/`` | ``image_2/`` | ``image_l/``, poses, ``times.txt``
+euroc     EuRoC / ASL folder: ``mav0/cam0/data.csv`` + ``sensor.yaml``, body ground truth · T_BS
+folder    a folder of images (natural order) + an intrinsics yaml/json
+video     a video file (OpenCV) + an intrinsics yaml/json beside it
+nerf      NeRF / instant-ngp ``transforms.json`` (OpenGL camera poses, converted to OpenCV)
+tsukuba   the New Tsukuba layout: ``images/`` + ``cam_traj_truth.txt``
+mcap      MCAP: foxglove (protobuf / JSON) and ROS 2 images, with CameraCalibration / CameraInfo
+========  ==========================================================================================
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from vo.errors import InputError
+from vo.readers.base import (
+    IMAGE_SUFFIXES,
+    OpenOptions,
+    SequenceFormat,
+    SequenceReader,
+    decode_image,
+    list_images,
+    load_intrinsics_file,
+    read_image,
+)
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".mjpeg")
+
+_MODULES = {
+    SequenceFormat.TUM: "vo.readers.tum",
+    SequenceFormat.KITTI: "vo.readers.kitti",
+    SequenceFormat.EUROC: "vo.readers.euroc",
+    SequenceFormat.FOLDER: "vo.readers.folder",
+    SequenceFormat.VIDEO: "vo.readers.video",
+    SequenceFormat.NERF: "vo.readers.nerf",
+    SequenceFormat.TSUKUBA: "vo.readers.tsukuba",
+    SequenceFormat.MCAP: "vo.readers.mcap_file",
+}
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "VIDEO_SUFFIXES",
+    "OpenOptions",
+    "SequenceFormat",
+    "SequenceReader",
+    "decode_image",
+    "detect_format",
+    "load_intrinsics_file",
+    "open_sequence",
+    "read_image",
+]
+
+
+def detect_format(path: str | Path) -> SequenceFormat:
+    """The format of a sequence file or folder, from its name and layout."""
+    path = Path(path)
+    if path.is_file():
+        suffix = path.suffix.lower()
+        if suffix == ".mcap":
+            return SequenceFormat.MCAP
+        if suffix in VIDEO_SUFFIXES:
+            return SequenceFormat.VIDEO
+        if suffix == ".json":
+            return SequenceFormat.NERF
+        raise InputError("unknown sequence format (expected .mcap, a video file or transforms.json)", path)
+    if not path.is_dir():
+        raise InputError("no such file or folder", path)
+    if (path / "transforms.json").is_file():
+        return SequenceFormat.NERF
+    if (path / "mav0").is_dir() or (path.name == "mav0" and (path / "cam0").is_dir()):
+        return SequenceFormat.EUROC
+    if (path / "rgb.txt").is_file():
+        return SequenceFormat.TUM
+    if (path / "calib.txt").is_file():
+        return SequenceFormat.KITTI
+    if (path / "cam_traj_truth.txt").is_file():
+        return SequenceFormat.TSUKUBA
+    if list_images(path):
+        return SequenceFormat.FOLDER
+    raise InputError(
+        "unknown sequence format: no images and no known layout (rgb.txt, calib.txt, mav0/, transforms.json, "
+        "cam_traj_truth.txt)",
+        path,
+    )
+
+
+def open_sequence(
+    path: str | Path,
+    format: SequenceFormat | str | None = None,
+    *,
+    intrinsics: str | Path | None = None,
+    topic: str | None = None,
+    start: int = 0,
+    end: int | None = None,
+    stride: int = 1,
+    undistort: bool = True,
+    max_time_diff: float = 0.02,
+) -> SequenceReader:
+    """Open a sequence for reading.
+
+    ``format`` overrides detection. ``intrinsics`` is a yaml/json file (keys fx fy cx cy, optional width height
+    distortion) that overrides the format's calibration. ``topic`` picks the MCAP image topic (EuRoC: the camera
+    folder, default ``cam0``). ``start:end:stride`` selects an excerpt (source indices are kept). With
+    ``undistort`` the frames are undistorted with the calibration's distortion and carry the same K without it.
+    ``max_time_diff`` (s) bounds the timestamp gap when associating ground truth.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path)
+    if format is None:
+        fmt = detect_format(path)
+    else:
+        try:
+            fmt = SequenceFormat(format)
+        except ValueError:
+            choices = ", ".join(f.value for f in SequenceFormat)
+            raise InputError(f"unknown format {format!r} (choose from {choices})", path) from None
+    options = OpenOptions(
+        intrinsics=None if intrinsics is None else Path(intrinsics),
+        topic=topic,
+        start=start,
+        end=end,
+        stride=stride,
+        undistort=undistort,
+        max_time_diff=float(max_time_diff),
+    )
+    return importlib.import_module(_MODULES[fmt]).open_reader(path, options)
