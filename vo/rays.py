@@ -252,3 +252,13 @@ def camera_from_rays_homography(
     w = torch.where(few[..., None], torch.ones_like(w), w)
     M = _fit_direction_homography(xn, d, w) @ N
     return _rq_direction_homography(M)
+
+
+def transform_rays(rays: np.ndarray, scale: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rays ``(..., 6)`` mapped by the similarity ``x ↦ s R x + t`` (numpy): ``d' = R d``, ``m' = p' × d'``."""
+    rays = np.asarray(rays, dtype=np.float64)
+    d = rays[..., :3] / np.linalg.norm(rays[..., :3], axis=-1, keepdims=True).clip(1e-30)
+    p = np.cross(d, rays[..., 3:])
+    d2 = d @ R.T
+    p2 = scale * p @ R.T + t
+    return np.concatenate([d2, np.cross(p2, d2)], axis=-1)

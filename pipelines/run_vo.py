@@ -1,0 +1,139 @@
+"""``vo run SEQUENCE``: visual odometry on an image sequence → trajectory files, summary, Rerun recording."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+from pathlib import Path
+
+REPO_RECORDINGS = Path("recordings")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", type=Path, help="sequence folder or file (TUM, KITTI, EuRoC, images, video, "
+                                               "transforms.json, New Tsukuba, MCAP)")
+    src = p.add_argument_group("input")
+    src.add_argument("--format", default=None, help="override format detection "
+                                                    "(tum, kitti, euroc, folder, video, nerf, tsukuba, mcap)")
+    src.add_argument("--intrinsics", type=Path, default=None, help="intrinsics yaml/json (fx fy cx cy [distortion])")
+    src.add_argument("--topic", default=None, help="MCAP image topic")
+    src.add_argument("--start", type=int, default=0, help="first frame")
+    src.add_argument("--end", type=int, default=None, help="stop before this frame")
+    src.add_argument("--stride", type=int, default=1, help="take every k-th frame")
+    src.add_argument("--no-undistort", action="store_true", help="use the images as they are")
+    fe = p.add_argument_group("front-end")
+    fe.add_argument("--frontend", choices=["network", "opencv", "oracle"], default="network",
+                    help="window estimator: the network (default), classical OpenCV features, or ground truth")
+    fe.add_argument("--checkpoint", type=Path, default=None, help="model checkpoint (default: the shipped one)")
+    fe.add_argument("--pose-source", choices=["head", "classical"], default="head",
+                    help="network poses from the pose head or from the classical conversion of its rays")
+    fe.add_argument("--window", type=int, default=None, help="frames per window (default: the model's maximum, 8)")
+    fe.add_argument("--window-stride", type=int, default=None, help="keyframes between window starts (default N/2)")
+    fe.add_argument("--features", choices=["orb", "sift"], default="orb", help="OpenCV front-end features")
+    fe.add_argument("--keyframes", choices=["all", "parallax"], default="all", help="keyframe selection")
+    fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
+    fe.add_argument("--device", default="cpu", help="torch device for the network")
+    be = p.add_argument_group("back-end")
+    be.add_argument("--sigma-mode", choices=["config", "agreement"], default="config",
+                    help="edge noise from the config or from the agreement of overlapping windows")
+    be.add_argument("--rotation-sigma-deg", type=float, default=1.0)
+    be.add_argument("--translation-sigma-rel", type=float, default=0.05)
+    be.add_argument("--huber", type=float, default=3.5, help="Huber threshold (0: no robust kernel)")
+    out = p.add_argument_group("output")
+    out.add_argument("--out", type=Path, default=None, help="output folder (default runs/<sequence>-<frontend>)")
+    out.add_argument("--align", choices=["sim3", "se3", "scale", "none"], default="sim3",
+                     help="alignment for the comparison with ground truth")
+    out.add_argument("--save", type=Path, default=None,
+                     help="recording path (default recordings/<sequence>-<model>-<date-time>.rrd)")
+    out.add_argument("--connect", nargs="?", const="", default=None, metavar="URL",
+                     help="stream to a running Rerun viewer (default URL when none given)")
+    out.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
+    out.add_argument("--no-record", action="store_true", help="no Rerun recording")
+    out.add_argument("--mcap", type=Path, default=None, help="also export the poses as foxglove MCAP")
+    out.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_estimator(args: argparse.Namespace):
+    """The window estimator the options ask for, and a short name of the model for output names."""
+    from vo.odometry import GroundTruthEstimator
+    from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+
+    if args.frontend == "oracle":
+        return GroundTruthEstimator(args.window or 8), "oracle"
+    if args.frontend == "opencv":
+        return OpenCVWindowEstimator(args.window or 8, FeatureKind(args.features)), f"opencv-{args.features}"
+    from models.checkpoint import load_model
+    from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
+
+    path = args.checkpoint or DEFAULT_CHECKPOINT
+    model, _ = load_model(path, device=args.device)
+    render_every = 0 if args.no_record else 4
+    est = NetworkWindowEstimator(model, args.window, PoseSource(args.pose_source), device=args.device,
+                                 render_every=render_every)
+    return est, f"{Path(path).stem}-{args.pose_source}"
+
+
+def check_writable_dir(path: Path) -> None:
+    from vo.errors import OutputError
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create the output folder ({e.strerror or e})") from None
+    if not os.access(path, os.W_OK):
+        raise OutputError(f"{path}: output folder is not writable")
+
+
+def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from pipelines.compare import print_comparison
+    from vo.mcap_export import McapPoseWriter
+    from vo.metrics import Alignment
+    from vo.odometry import KeyframePolicy, OdometryConfig, SigmaMode
+    from vo.posegraph import GraphConfig
+    from vo.readers import open_sequence
+    from vo.recording import Recorder
+    from vo.runner import run_sequence
+
+    reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
+                           start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort)
+    estimator, model_name = build_estimator(args)
+    out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
+    check_writable_dir(out_dir)  # fail before the run, not after it
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    rrd = None if args.no_record else (args.save or REPO_RECORDINGS / f"{reader.name}-{model_name}-{stamp}.rrd")
+    config = OdometryConfig(
+        window_stride=args.window_stride,
+        keyframes=KeyframePolicy(args.keyframes),
+        min_parallax_px=args.min_parallax,
+        sigma_mode=SigmaMode(args.sigma_mode),
+        rotation_sigma_deg=args.rotation_sigma_deg,
+        translation_sigma_rel=args.translation_sigma_rel,
+        graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None),
+    )
+    recorder = Recorder(rrd, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
+                        spawn=args.spawn, enabled=not args.no_record)
+    mcap = McapPoseWriter(args.mcap) if args.mcap else None
+    bar = None if args.no_progress else tqdm(total=len(reader), unit="frame", desc=f"vo run {reader.name}")
+    try:
+        result = run_sequence(reader, estimator, out_dir, config, recorder=recorder, mcap=mcap,
+                              alignment=Alignment(args.align), progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
+        recorder.close()
+        if mcap is not None:
+            mcap.close()
+    s = result.summary
+    print(f"{reader.name}: {s['frames']} frames, {s['windows']} windows, {s['frames_per_s']:.1f} frames/s "
+          f"({model_name})")
+    print(f"trajectory: {out_dir / 'trajectory.tum'}  {out_dir / 'trajectory.kitti'}  summary: {out_dir / 'summary.json'}")
+    if rrd is not None:
+        print(f"recording: {rrd}  (open with: rerun {rrd})")
+    if args.mcap:
+        print(f"mcap: {args.mcap}")
+    if result.comparison is not None:
+        print_comparison(result.comparison)
+    return 0

@@ -1,0 +1,210 @@
+"""One VO run over a sequence: odometry, incremental outputs, recording, MCAP export and the final comparison.
+
+``run_sequence(reader, estimator, out_dir, ...)`` writes into ``out_dir``:
+
+* ``trajectory.tum`` (the sequence's timestamps) and ``trajectory.kitti`` (one line per input frame), appended as
+  poses leave the sliding window — an interrupted run keeps them — then rewritten with the final optimisation;
+* ``summary.json``: frames, windows, time per stage, frames/s, and ATE / RPE when ground truth exists.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vo.errors import InputError
+from vo.frames import Frame
+from vo.geometry import geodesic_angle_deg, umeyama_alignment
+from vo.metrics import Alignment, TrajectoryComparison, compare_trajectories
+from vo.odometry import OdometryConfig, Trajectory, VisualOdometry, WindowEstimate, WindowEstimator
+from vo.rays import transform_rays
+from vo.readers import SequenceReader
+from vo.trajio import TrajectoryWriter
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    trajectory: Trajectory
+    comparison: TrajectoryComparison | None
+    summary: dict[str, Any]
+    out_dir: Path
+    edges: list[tuple[int, int]] = field(default_factory=list)
+
+
+class _RunHooks:
+    """Everything that happens after a window: incremental trajectory lines, the recording, the MCAP export."""
+
+    def __init__(self, reader: SequenceReader, writer: TrajectoryWriter, recorder=None, mcap=None):
+        self.reader = reader
+        self.writer = writer
+        self.recorder = recorder
+        self.mcap = mcap
+        self.frames: dict[int, Frame] = {}
+        self.logged_frames: set[int] = set()
+        self.record_s = 0.0
+        self.output_s = 0.0
+
+    def remember(self, frame: Frame) -> None:
+        if self.recorder is not None and self.recorder.enabled:
+            self.frames[frame.index] = frame
+
+    def __call__(self, odo: VisualOdometry, est: WindowEstimate) -> None:
+        t0 = time.perf_counter()
+        traj = odo.trajectory(odo.posed_prefix())
+        for k in range(self.writer.count, len(traj.frame_indices)):
+            self.writer.append(float(traj.timestamps[k]), traj.T_world_from_cam[k])
+            if self.mcap is not None:
+                self.mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
+        self.output_s += time.perf_counter() - t0
+        if self.recorder is not None and self.recorder.enabled:
+            t0 = time.perf_counter()
+            self._record(odo, est)
+            self.record_s += time.perf_counter() - t0
+
+    def _record(self, odo: VisualOdometry, est: WindowEstimate) -> None:
+        rec = self.recorder
+        traj = odo.trajectory()
+        gt_aligned = _aligned_ground_truth(traj, self.reader.ground_truth)
+        row_of = {int(i): k for k, i in enumerate(traj.frame_indices)}
+        for i in est.frame_indices:
+            if i in self.logged_frames or i not in self.frames:
+                continue
+            f = self.frames.pop(i)
+            k = row_of[i]
+            T_gt = None if gt_aligned is None or np.isnan(gt_aligned[k]).any() else gt_aligned[k]
+            rec.log_frame(i, f.timestamp, f.image, f.intrinsics.K, traj.T_world_from_cam[k], T_gt)
+            if T_gt is not None:
+                rec.log_scalars({
+                    "errors/translation": float(np.linalg.norm(traj.T_world_from_cam[k, :3, 3] - T_gt[:3, 3])),
+                    "errors/rotation_deg": float(geodesic_angle_deg(traj.T_world_from_cam[k, :3, :3], T_gt[:3, :3])),
+                })
+            self.logged_frames.add(i)
+        for i in [i for i in self.frames if i < est.frame_indices[0]]:
+            del self.frames[i]  # frames skipped as non-keyframes: never logged with an image
+        rec.log_trajectory("est", traj.T_world_from_cam[:, :3, 3], traj.frame_indices)
+        if gt_aligned is not None:
+            ok = ~np.isnan(gt_aligned[:, 0, 0])
+            rec.log_trajectory("gt", gt_aligned[ok, :3, 3], traj.frame_indices[ok])
+        rec.log_pose_graph({i: T[:3, 3] for i, T in odo.estimate.items()}, odo.graph.edges())
+        if est.rays is not None and est.grid_size:
+            # Window frame → world: the similarity that maps the (scaled) window poses onto the estimate.
+            T_world = np.stack([odo.estimate[i] for i in est.frame_indices])
+            sim = umeyama_alignment(est.T_win_from_cam[:, :3, 3], T_world[:, :3, 3]) if len(T_world) > 2 else None
+            if sim is not None:
+                rays_w = transform_rays(est.rays, sim.scale, sim.R, sim.t)
+                rec.log_rays(T_world, rays_w, est.grid_size)
+        for name, image in est.renders.items():
+            rec.log_render(name, image)
+        rec.log_scalars({f"timing/{k}_ms": 1000.0 * v for k, v in est.timings.items()})
+        for w in odo.warnings[len(getattr(self, "_warned", [])):]:
+            rec.log_warning(w)
+        self._warned = list(odo.warnings)
+
+
+def _aligned_ground_truth(traj: Trajectory, ground_truth: dict[int, np.ndarray]) -> np.ndarray | None:
+    """Ground truth Sim(3)-aligned onto the estimate ``(M, 4, 4)``, NaN for frames without it; None if < 3."""
+    idx = [k for k, i in enumerate(traj.frame_indices) if int(i) in ground_truth]
+    if len(idx) < 3:
+        return None
+    gt = np.stack([ground_truth[int(traj.frame_indices[k])] for k in idx])
+    try:
+        sim = umeyama_alignment(gt[:, :3, 3], traj.T_world_from_cam[idx, :3, 3])
+    except ValueError:
+        return None
+    out = np.full((len(traj.frame_indices), 4, 4), np.nan)
+    out[idx] = sim.apply_to_poses(gt)
+    return out
+
+
+def run_sequence(
+    reader: SequenceReader,
+    estimator: WindowEstimator,
+    out_dir: str | Path,
+    config: OdometryConfig | None = None,
+    recorder=None,
+    mcap=None,
+    alignment: Alignment = Alignment.SIM3,
+    progress=None,
+) -> RunResult:
+    """Run VO over ``reader`` with ``estimator``; outputs in ``out_dir`` (see the module docstring)."""
+    out_dir = Path(out_dir)
+    writer = TrajectoryWriter(out_dir)
+    hooks = _RunHooks(reader, writer, recorder, mcap)
+    odo = VisualOdometry(estimator, config, on_window=hooks)
+    if len(reader) < odo.N:
+        raise InputError(f"the sequence has {len(reader)} frames, fewer than the window of {odo.N}", reader.source)
+    if recorder is not None and recorder.enabled:
+        recorder.log_static_setup(reader.intrinsics)
+    t_start = time.perf_counter()
+    decode_s = 0.0
+    frames = iter(reader)
+    try:
+        while True:
+            t0 = time.perf_counter()
+            try:
+                frame = next(frames)
+            except StopIteration:
+                break
+            decode_s += time.perf_counter() - t0
+            hooks.remember(frame)
+            odo.track(frame)
+            if progress is not None:
+                progress.update(1)
+        traj = odo.finish()
+        t0 = time.perf_counter()
+        writer.rewrite(traj.timestamps, traj.T_world_from_cam)
+        hooks.output_s += time.perf_counter() - t0
+    finally:
+        writer.close()
+    if recorder is not None and recorder.enabled:
+        t0 = time.perf_counter()
+        recorder.log_trajectory("est", traj.T_world_from_cam[:, :3, 3], traj.frame_indices)
+        recorder.log_pose_graph({i: T[:3, 3] for i, T in odo.estimate.items()}, odo.graph.edges())
+        hooks.record_s += time.perf_counter() - t0
+    total_s = time.perf_counter() - t_start
+
+    comparison = None
+    if reader.ground_truth:
+        gt_ids = sorted(reader.ground_truth)
+        ts_of = dict(zip(reader.indices.tolist(), reader.timestamps.tolist(), strict=True))
+        t_gt = np.array([ts_of[i] for i in gt_ids])
+        T_gt = np.stack([reader.ground_truth[i] for i in gt_ids])
+        try:
+            comparison = compare_trajectories(traj.timestamps, traj.T_world_from_cam, t_gt, T_gt, alignment,
+                                              max_diff=1e-6)
+        except InputError as e:
+            log.warning("no comparison with ground truth: %s", e)
+    n = len(traj.frame_indices)
+    summary: dict[str, Any] = {
+        "sequence": reader.name,
+        "format": str(reader.format.value if hasattr(reader.format, "value") else reader.format),
+        "frames": n,
+        "keyframes": int(len(traj.keyframe_indices)),
+        "windows": odo.windows,
+        "window_size": odo.N,
+        "window_stride": odo.stride,
+        "graph_edges": len(odo.graph.edges()),
+        "time_s": {
+            "total": total_s,
+            "decode": decode_s,
+            "network": odo.timings["frontend"],
+            "keyframes": odo.timings["keyframes"],
+            "graph": odo.timings["graph"],
+            "output": hooks.output_s,
+            "record": hooks.record_s,
+        },
+        "frames_per_s": n / total_s if total_s > 0 else None,
+        "warnings": odo.warnings + list(getattr(estimator, "warnings", [])),
+    }
+    if comparison is not None:
+        summary["metrics"] = comparison.to_dict()
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges())
