@@ -88,7 +88,7 @@ def check_writable_dir(path: Path) -> None:
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from pipelines.compare import print_comparison
+    from pipelines.compare import format_table
     from vo.mcap_export import McapPoseWriter
     from vo.metrics import Alignment
     from vo.odometry import KeyframePolicy, OdometryConfig, SigmaMode
@@ -135,5 +135,8 @@ def main(args: argparse.Namespace) -> int:
     if args.mcap:
         print(f"mcap: {args.mcap}")
     if result.comparison is not None:
-        print_comparison(result.comparison)
+        from vo.plots import plot_trajectory_comparison
+
+        print(format_table(result.comparison.to_dict()))
+        plot_trajectory_comparison(result.comparison, out_dir / "comparison.png", title=f"{reader.name} ({model_name})")
     return 0

@@ -75,8 +75,8 @@ class OpenCVWindowEstimator:
         T_cam_from_win = [np.eye(4)] + [None] * (n - 1)
         points, point_ids = np.zeros((0, 3)), np.zeros(0, int)
         if len(i0) >= 8:
-            E, mask = cv2.findEssentialMat(p0[i0], pl[il], K, cv2.RANSAC, 0.999, self.ransac_px)
-            if E is not None and E.shape == (3, 3):
+            E, mask = _essential(p0[i0], pl[il], K, self.ransac_px)
+            if E is not None:
                 _, R, t, mask = cv2.recoverPose(E, p0[i0], pl[il], K, mask=mask)
                 T_cam_from_win[-1] = se3_from_Rt(R, t.reshape(3))
                 inl = mask.reshape(-1) > 0
@@ -122,6 +122,22 @@ class OpenCVWindowEstimator:
         log.warning(msg)
         self.warnings.append(msg)
         return WindowEstimate([f.index for f in frames], np.tile(np.eye(4), (len(frames), 1, 1)))
+
+
+def _essential(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, threshold_px: float):
+    """Essential matrix and inlier mask, or ``(None, None)``; MAGSAC first, plain RANSAC as the second try.
+
+    OpenCV's 5-point solver can throw on degenerate samples (duplicate points), so duplicates are removed
+    first and a throw counts as a failed estimate.
+    """
+    for method in (cv2.USAC_MAGSAC, cv2.RANSAC):
+        try:
+            E, mask = cv2.findEssentialMat(pts0, pts1, K, method, 0.999, threshold_px)
+        except cv2.error:
+            continue
+        if E is not None and E.shape == (3, 3) and mask is not None and int(mask.sum()) >= 8:
+            return E, mask
+    return None, None
 
 
 def _triangulate(K, T_1_from_0, pts0, pts1, ids):
