@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import numbers
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -60,11 +61,11 @@ class OpenOptions:
     max_time_diff: float = 0.02
 
     def __post_init__(self):
-        if not (isinstance(self.start, int) and self.start >= 0):
+        if not (isinstance(self.start, numbers.Integral) and self.start >= 0):
             raise ConfigError(f"start must be an integer >= 0, got {self.start!r}")
-        if self.end is not None and not (isinstance(self.end, int) and self.end > self.start):
+        if self.end is not None and not (isinstance(self.end, numbers.Integral) and self.end > self.start):
             raise ConfigError(f"end must be an integer > start ({self.start}), got {self.end!r}")
-        if not (isinstance(self.stride, int) and self.stride >= 1):
+        if not (isinstance(self.stride, numbers.Integral) and self.stride >= 1):
             raise ConfigError(f"stride must be an integer >= 1, got {self.stride!r}")
         if not (math.isfinite(self.max_time_diff) and self.max_time_diff > 0):
             raise ConfigError(f"max_time_diff must be a positive number of seconds, got {self.max_time_diff!r}")
@@ -81,6 +82,9 @@ class SequenceReader(ABC):
     read, with its distortion); ``num_source_frames``; ``indices`` (N,) source indices of the selected frames;
     ``timestamps`` (N,) seconds; ``ground_truth`` {source index: ``T_world_from_cam`` (4, 4)} for the
     selected frames that have one; ``undistorted`` (whether frames are undistorted on the fly).
+
+    ``Frame.path`` is the image file, ``<video>#<n>`` for a video frame, ``<file.mcap>:<topic>#<n>`` for an
+    MCAP message.
     """
 
     def __init__(
@@ -122,17 +126,20 @@ class SequenceReader(ABC):
     def __iter__(self) -> Iterator[Frame]:
         W, H = self.intrinsics.width, self.intrinsics.height
         images = self._iter_images(self.indices)
-        for index, timestamp in zip(self.indices.tolist(), self.timestamps.tolist(), strict=True):
-            image, where = next(images)
-            if image.shape[:2] != (H, W):
-                raise InputError(
-                    f"image is {image.shape[1]}x{image.shape[0]} but the sequence's intrinsics are for {W}x{H}",
-                    where or self.source,
-                )
-            if self.undistorted:
-                image = self._undistort(image)
-            T = self.ground_truth.get(index)
-            yield Frame(index, timestamp, image, self.intrinsics, None if T is None else T.copy(), where)
+        try:
+            for index, timestamp in zip(self.indices.tolist(), self.timestamps.tolist(), strict=True):
+                image, where = next(images)
+                if image.shape[:2] != (H, W):
+                    raise InputError(
+                        f"image is {image.shape[1]}x{image.shape[0]} but the sequence's intrinsics are for {W}x{H}",
+                        where or self.source,
+                    )
+                if self.undistorted:
+                    image = self._undistort(image)
+                T = self.ground_truth.get(index)
+                yield Frame(index, timestamp, image, self.intrinsics, None if T is None else T.copy(), where)
+        finally:
+            images.close()  # releases the source (video capture, MCAP file) when iteration stops early
 
     @abstractmethod
     def _iter_images(self, indices: np.ndarray) -> Iterator[tuple[np.ndarray, str | None]]:

@@ -1,0 +1,45 @@
+"""A folder of images in natural order (frame2 < frame10) with an intrinsics yaml/json.
+
+Intrinsics: the ``intrinsics`` option, else ``intrinsics.yaml``/``.yml``/``.json`` in the folder or beside it
+(in its parent). No timestamps: a frame's timestamp is its index.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vo.errors import InputError
+from vo.readers.base import (
+    ImageFilesReader,
+    OpenOptions,
+    SequenceFormat,
+    image_size,
+    list_images,
+    resolve_intrinsics,
+)
+
+
+def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
+    if not folder.is_dir():
+        raise InputError("not a folder", folder)
+    images = list_images(folder)
+    if not images:
+        raise InputError("folder has no images", folder)
+    size = image_size(images[0])
+    resolved = resolve_intrinsics(options, size, folder, folder.parent)
+    if resolved is None:
+        raise InputError(
+            "missing intrinsics: put intrinsics.yaml/.json (fx fy cx cy) in or beside the folder, or pass one", folder
+        )
+    return ImageFilesReader(
+        name=folder.resolve().name,
+        fmt=SequenceFormat.FOLDER,
+        source=folder,
+        intrinsics=resolved[0],
+        timestamps=np.arange(len(images), dtype=np.float64),
+        ground_truth={},
+        options=options,
+        image_paths=images,
+    )
