@@ -7,7 +7,7 @@ The entity tree mirrors the frame tree::
     world/camera/est/image      Pinhole (OpenCV axes, RDF) + the input image
     world/camera/gt             Transform3D world_from_camera of the aligned ground truth
     world/camera/gt/image       Pinhole (another colour, no image)
-    world/trajectory/{est,gt}   LineStrips3D of the camera centres (the estimate re-logged after each optimisation)
+    world/trajectory/{est,gt}   LineStrips3D of the camera centres (the estimate re-logged per optimisation)
     world/graph/{edges,nodes}   pose graph: LineStrips3D segments + Points3D
     world/rays                  Arrows3D of predicted rays from the camera centres
     fields/{direction,moment}   ray fields as colour images (the paper's Figure 4a)
@@ -23,21 +23,25 @@ from __future__ import annotations
 
 import enum
 import logging
+import socket
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import wraps
 from pathlib import Path
 from typing import Any, TypeVar
+from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from vo.errors import OutputError
+from vo.errors import InputError, OutputError
 from vo.frames import CameraIntrinsics
 from vo.geometry import check_finite, check_shape
+from vo.mcap_export import ns_from_seconds
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +58,7 @@ PALETTE = np.array(
     dtype=np.uint8,
 )
 GT_ALPHA = 90
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 
 class ImageEncoding(enum.Enum):
@@ -109,6 +114,19 @@ def _check_writable(path: Path) -> Path:
     except OSError as exc:
         raise OutputError(f"{path}: cannot write the recording ({exc.strerror or exc})") from exc
     return path
+
+
+def _check_viewer_listening(url: str, timeout_s: float = 1.0) -> None:
+    """Fail now on a viewer that is not there (Rerun would block 5 s, then buffer and drop the data)."""
+    parts = urlsplit(url)
+    if not parts.scheme.startswith("rerun") or parts.hostname is None:
+        raise OutputError(f"{url}: not a Rerun viewer URL (rerun+http://host:port/proxy)")
+    port = parts.port or 9876
+    try:
+        with socket.create_connection((parts.hostname, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise OutputError(f"{url}: no Rerun viewer is listening ({exc.strerror or exc})") from exc
 
 
 def _as_image_u8(image: np.ndarray, name: str) -> np.ndarray:
@@ -186,7 +204,8 @@ def cameras_blueprint(prefixes: Sequence[str]) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Grid(*views) if len(views) > 1 else views[0],
-            rrb.Horizontal(rrb.TimeSeriesView(origin="metrics", name="metrics"), rrb.TextLogView(origin="log")),
+            rrb.Horizontal(rrb.TimeSeriesView(origin="metrics", name="metrics"),
+                           rrb.TextLogView(origin="log")),
             row_shares=[3, 1],
         )
     )
@@ -204,33 +223,35 @@ class Recorder:
     All inputs are numpy; poses are ``T_world_from_cam`` (4, 4) in OpenCV camera axes.
     """
 
-    def __init__(self, path: Path | str | None, *, application_id: str = "vo", recording_name: str | None = None,
-                 connect: str | None = None, spawn: bool = False, enabled: bool = True,
+    def __init__(self, path: Path | str | None, *, application_id: str = "vo",
+                 recording_name: str | None = None, connect: str | None = None, spawn: bool = False,
+                 enabled: bool = True,
                  options: RecorderOptions | None = None, spawn_port: int = 9876):
         self.options = options or RecorderOptions()
         self.path = None if path is None else Path(path)
         self.overhead_s = 0.0
         self._rec: rr.RecordingStream | None = None
         self._last_flush = time.perf_counter()
-        self._logged_K: np.ndarray | None = None
+        self._pinholes: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._series_styled: set[str] = set()
         self._frame: int | None = None
-        self._logged_size: tuple[int, int] | None = None
+        self._flush_warned = False
         self._K_setup: np.ndarray | None = None
         self._image_size: tuple[int, int] | None = None
         if not enabled or (path is None and connect is None and not spawn):
             return
 
         sinks: list[Any] = []
+        if connect is not None and not spawn:
+            _check_viewer_listening(connect or DEFAULT_VIEWER_URL)
+            sinks.append(rr.GrpcSink(connect or DEFAULT_VIEWER_URL))
         if self.path is not None:
             _check_writable(self.path)
             sinks.append(rr.FileSink(str(self.path)))
         rec = rr.RecordingStream(application_id, make_default=False, make_thread_default=False)
         if spawn:
             rec.spawn(port=spawn_port, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{spawn_port}/proxy"))
-        if connect is not None and not spawn:
-            sinks.append(rr.GrpcSink(connect or None))
+            sinks.append(rr.GrpcSink(DEFAULT_VIEWER_URL.replace("9876", str(spawn_port))))
         rec.set_sinks(*sinks)
         if recording_name:
             rec.send_recording_name(recording_name)
@@ -249,6 +270,8 @@ class Recorder:
         rec, self._rec = self._rec, None
         try:
             rec.flush()
+        except RuntimeError as exc:  # a viewer that went away; the file sink is flushed regardless
+            logger.warning("recording: flush failed: %s", exc)
         finally:
             rec.disconnect()
         logger.debug("recording closed (%.3f s spent logging)", self.overhead_s)
@@ -262,8 +285,7 @@ class Recorder:
     @_timed
     def flush(self) -> None:
         """Block until everything logged so far is written to the sinks."""
-        self._rec.flush()
-        self._last_flush = time.perf_counter()
+        self._flush_quietly()
 
     @_timed
     def send_blueprint(self, blueprint: rrb.Blueprint) -> None:
@@ -277,7 +299,8 @@ class Recorder:
     # ------------------------------------------------------------------------------------------ VO run
 
     @_timed
-    def log_static_setup(self, intrinsics: CameraIntrinsics, image_size: tuple[int, int] | None = None) -> None:
+    def log_static_setup(self, intrinsics: CameraIntrinsics,
+                         image_size: tuple[int, int] | None = None) -> None:
         """View coordinates, the VO blueprint, and the default camera of :meth:`log_frame`. Call once first.
 
         ``image_size`` is (width, height) of the images ``intrinsics`` describe, default the intrinsics' own.
@@ -292,7 +315,8 @@ class Recorder:
     def _set_frame_time(self, index: int, timestamp: float | None) -> None:
         self._rec.set_time("frame", sequence=int(index))
         if timestamp is not None:
-            self._rec.set_time("time", duration=float(timestamp))
+            # Integer ns: Rerun's own float conversion (t·1e9) rounds epoch-sized stamps to 256 ns.
+            self._rec.set_time("time", duration=np.timedelta64(ns_from_seconds(float(timestamp)), "ns"))
         self._frame = int(index)
 
     def _encode(self, image: np.ndarray) -> rr.EncodedImage | rr.Image:
@@ -310,16 +334,17 @@ class Recorder:
                   T_world_from_cam_gt: np.ndarray | None = None) -> None:
         """One input frame: sets the ``frame``/``time`` timelines, logs the image and the camera poses.
 
-        ``image`` (H, W, 3) uint8 RGB; ``K`` (3, 3) of that image (None: the setup intrinsics). A missing estimate (tracking lost) leaves
-        the camera where it was; the ground truth is expected already aligned to the estimate's world.
+        ``image`` (H, W, 3) uint8 RGB; ``K`` (3, 3) of that image (None: the setup intrinsics). A missing
+        estimate (tracking lost) leaves the camera where it was; the ground truth is expected already aligned
+        to the estimate's world.
         """
         image = _as_image_u8(image, "image")
         if K is None:
             if self._K_setup is None:
                 raise ValueError("K is None and log_static_setup was not called")
             if (image.shape[1], image.shape[0]) != self._image_size:
-                raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but the setup intrinsics are for "
-                                 f"{self._image_size[0]}x{self._image_size[1]}; pass K")
+                raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but the setup intrinsics are "
+                                 f"for {self._image_size[0]}x{self._image_size[1]}; pass K")
             K = self._K_setup
         K = np.asarray(K, dtype=np.float64)
         check_shape(K, (3, 3), "K")
@@ -333,14 +358,7 @@ class Recorder:
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
             K = _scaled_K(K, size[0] / w)
         h, w = image.shape[:2]
-        if self._logged_K is None or not np.array_equal(K, self._logged_K) or self._logged_size != (w, h):
-            # Temporal, not static: a static Pinhole would hide every later change of the intrinsics.
-            rec.log("world/camera/est/image", rr.Pinhole(image_from_camera=K, resolution=[w, h],
-                                                         camera_xyz=rr.ViewCoordinates.RDF, color=COLOR_EST))
-            rec.log("world/camera/gt/image", rr.Pinhole(image_from_camera=K, resolution=[w, h],
-                                                        camera_xyz=rr.ViewCoordinates.RDF, color=COLOR_GT,
-                                                        line_width=1.0))
-            self._logged_K, self._logged_size = K.copy(), (w, h)
+        self._log_pinhole("world/camera/est/image", K, (w, h), color=COLOR_EST)
 
         if T_world_from_cam_est is not None:
             T = np.asarray(T_world_from_cam_est, dtype=np.float64)
@@ -352,20 +370,40 @@ class Recorder:
             check_shape(T, (4, 4), "T_world_from_cam_gt")
             check_finite(T, "T_world_from_cam_gt")
             rec.log("world/camera/gt", _transform(T))
+            # Only once there is a ground-truth pose: a frustum without one would sit at the world origin.
+            self._log_pinhole("world/camera/gt/image", K, (w, h), color=COLOR_GT, line_width=1.0)
         rec.log("world/camera/est/image", self._encode(image))
 
-        now = time.perf_counter()
-        if now - self._last_flush >= self.options.flush_interval_s:
-            rec.flush()
-            self._last_flush = time.perf_counter()
+        if time.perf_counter() - self._last_flush >= self.options.flush_interval_s:
+            self._flush_quietly()
 
-    def _ensure_time(self, frame_indices: np.ndarray | None = None) -> None:
-        if self._frame is None and frame_indices is not None and len(frame_indices):
+    def _flush_quietly(self) -> None:
+        try:
+            self._rec.flush()
+        except RuntimeError as exc:
+            if not self._flush_warned:
+                logger.warning("recording: flush failed (further failures not reported): %s", exc)
+                self._flush_warned = True
+        self._last_flush = time.perf_counter()
+
+    def _log_pinhole(self, entity: str, K: np.ndarray, size: tuple[int, int], **style) -> None:
+        """Log the camera model when it changes. Temporal, not static: a static Pinhole would hide every later
+        change of the intrinsics."""
+        if entity in self._pinholes and np.array_equal(self._pinholes[entity][0], K) \
+                and self._pinholes[entity][1] == size:
+            return
+        self._rec.log(entity, rr.Pinhole(image_from_camera=K, resolution=list(size),
+                                         camera_xyz=rr.ViewCoordinates.RDF, **style))
+        self._pinholes[entity] = (K.copy(), size)
+
+    def _ensure_time(self, frame_indices: np.ndarray) -> None:
+        """Before the first frame, log at the newest of ``frame_indices`` instead of at no time at all."""
+        if self._frame is None and len(frame_indices):
             self._set_frame_time(int(np.max(frame_indices)), None)
 
     @_timed
     def log_trajectory(self, name: str, positions: np.ndarray, frame_indices: np.ndarray) -> None:
-        """The camera-centre path ``world/trajectory/<name>`` (``name`` is ``"est"`` or ``"gt"``) at the current
+        """The camera-centre path ``world/trajectory/<name>`` (``name``: ``"est"`` or ``"gt"``) at the current
         frame. Re-log the estimate after each optimisation: the latest call is what the viewer shows.
 
         ``positions`` (M, 3) in the order of ``frame_indices`` (M,). Each call sends all M points, so call it
@@ -375,6 +413,7 @@ class Recorder:
             raise ValueError(f"name must be 'est' or 'gt', got {name!r}")
         positions = np.asarray(positions, dtype=np.float64)
         check_shape(positions, (3,), "positions")
+        check_finite(positions, "positions")
         frame_indices = np.asarray(frame_indices)
         if positions.ndim != 2 or frame_indices.shape != (len(positions),):
             raise ValueError(f"positions (M, 3) and frame_indices (M,) disagree: {positions.shape}, "
@@ -384,10 +423,11 @@ class Recorder:
         self._rec.log(f"world/trajectory/{name}", rr.LineStrips3D([positions], colors=[color]))
 
     @_timed
-    def log_pose_graph(self, positions: Mapping[int, np.ndarray], edges: Sequence[tuple[int, int]]) -> None:
+    def log_pose_graph(self, positions: Mapping[int, np.ndarray], edges: Sequence[tuple[int, int]],
+                       loop_edges: Sequence[tuple[int, int]] = ()) -> None:
         """Pose-graph nodes (``world/graph/nodes``) and edges (``world/graph/edges``, one segment each).
 
-        Edges between neighbours in node order are odometry (grey), the others loop closures (magenta).
+        Edges are grey; those also in ``loop_edges`` (loop closures) magenta.
         """
         keys = sorted(positions)
         rank = {k: r for r, k in enumerate(keys)}
@@ -397,7 +437,8 @@ class Recorder:
         if missing:
             raise ValueError(f"edges refer to nodes without a position: {missing[:3]}")
         segments = np.array([[P[rank[i]], P[rank[j]]] for i, j in edges]).reshape(-1, 2, 3)
-        colors = [COLOR_GRAPH_ODOMETRY if abs(rank[i] - rank[j]) == 1 else COLOR_GRAPH_LOOP for i, j in edges]
+        loops = {(int(i), int(j)) for i, j in loop_edges} | {(int(j), int(i)) for i, j in loop_edges}
+        colors = [COLOR_GRAPH_LOOP if (int(i), int(j)) in loops else COLOR_GRAPH_ODOMETRY for i, j in edges]
         self._ensure_time(np.array(keys))
         self._rec.log("world/graph/edges", rr.LineStrips3D(segments, colors=colors))
         self._rec.log("world/graph/nodes", rr.Points3D(P, radii=[-2.0], labels=[str(k) for k in keys],
@@ -410,7 +451,7 @@ class Recorder:
 
         3D: ``world/rays`` arrows from each camera centre along d, every ``subsample``-th grid row and column,
         ``length`` long (default a fifth of the cameras' extent), coloured by direction.
-        2D: ``fields/direction`` (0.5 + 0.5·d) and ``fields/moment`` (normalised m), one (G, G) tile per camera.
+        2D: ``fields/direction`` (0.5 + 0.5·d) and ``fields/moment`` (normalised m), a (G, G) tile per camera.
         """
         T = np.asarray(T_world_from_cam, dtype=np.float64)
         rays = np.asarray(rays, dtype=np.float64)
@@ -430,7 +471,6 @@ class Recorder:
             length = 0.2 * extent if extent > 1e-9 else 0.1
         d = sub[..., :3]
         origins = np.broadcast_to(centres[:, None, :], d.shape).reshape(-1, 3)
-        self._ensure_time()
         self._rec.log("world/rays", rr.Arrows3D(vectors=(d * length).reshape(-1, 3), origins=origins,
                                                 colors=direction_field_rgb(d.reshape(-1, 3))))
         # Tiles side by side: (G, N·G, 3).
@@ -460,8 +500,8 @@ class Recorder:
             path = f"metrics/{name.strip('/')}"
             if path not in self._series_styled:
                 color = PALETTE[len(self._series_styled) % len(PALETTE)]
-                self._rec.log(path, rr.SeriesLines(names=[name.rsplit("/", 1)[-1]], colors=[color], widths=[1.5]),
-                              static=True)
+                style = rr.SeriesLines(names=[name.rsplit("/", 1)[-1]], colors=[color], widths=[1.5])
+                self._rec.log(path, style, static=True)
                 self._series_styled.add(path)
             self._rec.log(path, rr.Scalars(float(value)))
 
@@ -480,9 +520,10 @@ class Recorder:
                         image_size: tuple[int, int] | None = None) -> None:
         """A set of N cameras, prediction against ground truth (the paper's Figure 4b).
 
-        ``<prefix>/pred/<i>`` solid frusta with the (downscaled) image, ``<prefix>/gt/<i>`` faded thin frusta, the
-        same colour per image. ``K`` (3, 3) or (N, 3, 3) of the images; ``image_size`` (width, height) is
-        needed only without images (default 2·principal point). Both sets should be aligned beforehand.
+        ``<prefix>/pred/<i>``: solid frusta with the (downscaled) image; ``<prefix>/gt/<i>``: faded thin
+        frusta; the same colour per image. ``K`` (3, 3) or (N, 3, 3) of the images; ``image_size`` (width,
+        height) is needed only without images (default 2·principal point + 1). Both sets should be aligned
+        beforehand.
         """
         T_pred = np.asarray(T_pred, dtype=np.float64)
         check_shape(T_pred, (4, 4), "T_pred")
@@ -496,7 +537,6 @@ class Recorder:
         if images is not None and len(images) != N:
             raise ValueError(f"images has {len(images)} entries for {N} cameras")
         prefix = prefix.strip("/")
-        self._ensure_time()
         max_side = self.options.camera_set_image_max_side
         for i in range(N):
             color = PALETTE[i % len(PALETTE)]
@@ -533,20 +573,20 @@ def repair_rrd(src: Path | str, dst: Path | str) -> int:
 
     Only the recording store is kept (not the blueprint).
     """
-    from rerun.chunk import RrdReader
+    from rerun.chunk import LazyChunkStream, RrdReader
 
-    reader = RrdReader(src)
-    entries = reader.recordings()
-    if not entries:
-        raise OutputError(f"{src}: no recording in the file")
-    entry = entries[0]
-    stream = reader.stream(store=entry)
-    chunks = stream.to_chunks()
+    if not Path(src).is_file():
+        raise InputError("no such recording", src)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")  # expected: that is the point
+        reader = RrdReader(src)
+        entries = reader.recordings()
+        if not entries:
+            raise InputError("no recording in the file", src)
+        chunks = reader.stream(store=entries[0]).to_chunks()
     _check_writable(Path(dst))
-    from rerun.chunk import LazyChunkStream
-
-    LazyChunkStream.from_iter(chunks).write_rrd(dst, application_id=entry.application_id,
-                                                recording_id=entry.recording_id)
+    LazyChunkStream.from_iter(chunks).write_rrd(dst, application_id=entries[0].application_id,
+                                                recording_id=entries[0].recording_id)
     return len(chunks)
 
 

@@ -161,6 +161,9 @@ def run_sequence(
         traj = odo.finish()
         t0 = time.perf_counter()
         writer.rewrite(traj.timestamps, traj.T_world_from_cam)
+        if mcap is not None:  # MCAP is append-only: the tail of the window gets its final poses
+            for k in range(mcap.count, len(traj.frame_indices)):
+                mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
         hooks.output_s += time.perf_counter() - t0
     finally:
         writer.close()
