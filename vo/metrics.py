@@ -99,7 +99,9 @@ def _check_trajectory_pair(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndar
         if T.ndim != 3:
             raise ValueError(f"{name} must have shape (M, 4, 4), got {T.shape}")
     if len(T_est) != len(T_gt):
-        raise ValueError(f"T_est and T_gt must have the same length (associate first), got {len(T_est)} and {len(T_gt)}")
+        raise ValueError(
+            f"T_est and T_gt must have the same length (associate first), got {len(T_est)} and {len(T_gt)}"
+        )
     if len(T_est) == 0:
         raise ValueError("T_est and T_gt are empty")
     return np.asarray(T_est, dtype=np.float64), np.asarray(T_gt, dtype=np.float64)
@@ -122,7 +124,9 @@ def _sim3_dict(S: Sim3) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------- association
 
 
-def associate(t_est: np.ndarray, t_gt: np.ndarray, max_diff: float = DEFAULT_MAX_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
+def associate(
+    t_est: np.ndarray, t_gt: np.ndarray, max_diff: float = DEFAULT_MAX_DIFF_S
+) -> tuple[np.ndarray, np.ndarray]:
     """Pair estimated and ground-truth poses by nearest timestamp: ``(idx_est (K,), idx_gt (K,))`` int64.
 
     As evo's ``associate_trajectories`` (nearest time): each stamp of the shorter trajectory (the estimate when
@@ -142,7 +146,7 @@ def associate(t_est: np.ndarray, t_gt: np.ndarray, max_diff: float = DEFAULT_MAX
     if len(t_est) == 0 or len(t_gt) == 0:
         return empty, empty.copy()
 
-    est_is_short = not len(t_gt) > len(t_est)
+    est_is_short = not len(t_est) > len(t_gt)
     short, long_ = (t_est, t_gt) if est_is_short else (t_gt, t_est)
 
     order = np.argsort(long_, kind="stable")
@@ -360,9 +364,13 @@ def rpe(
     T_aligned, S = align_trajectory(T_est, T_gt, alignment)
     Q = np.asarray(T_gt, dtype=np.float64)
     unit = DeltaUnit(unit)
-    pairs = rpe_pairs((Q if pairs_from_reference else T_aligned)[:, :3, 3], delta, unit, all_pairs, rel_delta_tol)
+    pairs = rpe_pairs(
+        (Q if pairs_from_reference else T_aligned)[:, :3, 3], delta, unit, all_pairs, rel_delta_tol
+    )
     if len(pairs) == 0:
-        raise ConfigError(f"RPE delta = {delta} {unit.value} gives no pose pair among {len(Q)} poses; use a smaller delta")
+        raise ConfigError(
+            f"RPE delta = {delta} {unit.value} gives no pose pair among {len(Q)} poses; use a smaller delta"
+        )
     i, j = pairs[:, 0], pairs[:, 1]
     Q_rel = se3_inverse(Q[i]) @ Q[j]
     P_rel = se3_inverse(T_aligned[i]) @ T_aligned[j]
@@ -434,7 +442,9 @@ def compare_trajectories(
     for t, T, name in ((t_est, T_est, "estimate"), (t_gt, T_gt, "ground truth")):
         check_shape(T, (4, 4), f"T of the {name}")
         if T.ndim != 3 or len(t) != len(T):
-            raise ValueError(f"the {name} needs timestamps (M,) and poses (M, 4, 4), got {t.shape} and {T.shape}")
+            raise ValueError(
+                f"the {name} needs timestamps (M,) and poses (M, 4, 4), got {t.shape} and {T.shape}"
+            )
     idx_est, idx_gt = associate(t_est, t_gt, max_diff)
     if len(idx_est) == 0:
         raise InputError(
@@ -445,7 +455,9 @@ def compare_trajectories(
         raise InputError(f"only {len(idx_est)} pose associated within {max_diff} s; at least 2 are needed")
     dropped = len(t_est) - len(idx_est)
     if dropped:
-        logger.warning("%d of %d estimated poses have no ground truth within %g s", dropped, len(t_est), max_diff)
+        logger.warning(
+            "%d of %d estimated poses have no ground truth within %g s", dropped, len(t_est), max_diff
+        )
     T_e = np.asarray(T_est, dtype=np.float64)[idx_est]
     T_g = np.asarray(T_gt, dtype=np.float64)[idx_gt]
     ate_result = ate(T_e, T_g, alignment)
@@ -530,7 +542,9 @@ def camera_centre_errors(c_pred: np.ndarray, c_gt: np.ndarray, scene_scale: floa
         if c.ndim != 2:
             raise ValueError(f"{name} must have shape (N, 3), got {c.shape}")
     if c_pred.shape != c_gt.shape or len(c_gt) == 0:
-        raise ValueError(f"c_pred and c_gt must have the same shape (N, 3), N >= 1, got {c_pred.shape}, {c_gt.shape}")
+        raise ValueError(
+            f"c_pred and c_gt must have the same shape (N, 3), N >= 1, got {c_pred.shape}, {c_gt.shape}"
+        )
     if not scene_scale > 0:
         raise ValueError(f"scene_scale must be > 0, got {scene_scale}")
     src = np.asarray(c_pred, dtype=np.float64)
