@@ -36,7 +36,7 @@ def test_kitti_round_trip_and_detection(tmp_path, rng):
     [
         ("0 1 2 3 0 0 0 1\n1 1 2 3 0 0 1\n", "line 2: expected 8 numbers, got 7"),
         ("0 1 2 3 0 0 0 x\n", "line 1: not a number"),
-        ("0 1 2 3 0 0 0 0\n", "zero-length quaternion"),
+        ("# header\n0 1 2 3 0 0 0 1\n1 1 2 3 0 0 0 0\n", "line 3: zero-length quaternion"),
         ("# only a comment\n", "no poses"),
         ("0 nan 2 3 0 0 0 1\n", "NaN"),
     ],

@@ -235,7 +235,9 @@ class VisualOdometry:
                 sig_t = max(sig_rel * length, floor)
                 self.graph.add_between(ids[a], ids[b], T_ab, np.array([sig_rot] * 3 + [sig_t] * 3))
         self.graph.update()
-        self.estimate = self.graph.estimate()
+        # Only this window's poses are refreshed (O(N), not O(graph)); finish() reads the whole graph.
+        for i in ids:
+            self.estimate[i] = self.graph.pose(i)
         self.timings["graph"] += time.perf_counter() - t0
         self.windows += 1
         est.frame_indices = ids

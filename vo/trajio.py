@@ -51,10 +51,11 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Quaternions are normalised; a zero-length quaternion is an error.
     """
     path = Path(path)
-    data = np.stack([_floats(f, 8, path, n) for n, f in _rows(path)])
+    rows = _rows(path)
+    data = np.stack([_floats(f, 8, path, n) for n, f in rows])
     norms = np.linalg.norm(data[:, 4:8], axis=1)
     if (norms < 1e-9).any():
-        raise InputError(f"line {int(np.argmax(norms < 1e-9)) + 1}: zero-length quaternion", path)
+        raise InputError(f"line {rows[int(np.argmax(norms < 1e-9))][0]}: zero-length quaternion", path)
     R = rotmat_from_quat_xyzw(data[:, 4:8] / norms[:, None])
     return data[:, 0].copy(), se3_from_Rt(R, data[:, 1:4])
 
