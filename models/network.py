@@ -1,0 +1,239 @@
+"""The Camera Ray Token network: encoder → ray DiT → direction/moment branches → pose head (+ render head).
+
+``CameraRayTokenNet(cfg).forward(images, K)`` predicts, for a window of N images, the Plücker ray of every
+patch centre (RayDiffusion's ray regression) **and** each camera's pose directly from the pose head (the
+paper's end-to-end path). :meth:`CameraRayTokenNet.classical_poses` converts the same predicted rays to poses
+the classical way (Procrustes rotation with the known K + least-squares centre), so "ray regression" and the
+pose head are compared on identical predictions.
+
+Poses are ``T_world_from_cam`` in the window's normalised frame (OpenCV camera axes). ``K`` is in pixels of
+the S×S network input.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from models.config import ModelConfig
+from models.dit import RayDiT
+from models.encoders import build_encoder
+from models.heads import PoseHead, RayBranches, RenderHead, rotmat_from_unit_quat_wxyz
+from vo.geometry import se3_from_Rt
+from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
+
+log = logging.getLogger(__name__)
+
+# Pixel range tolerance of the [0, 1] image check (resampling overshoot).
+IMAGE_RANGE_TOL = 1e-3
+
+
+@dataclass
+class RayTokenOutput:
+    """Outputs of one forward pass over a batch of windows (B windows, N images, P = G² patches)."""
+
+    rays: torch.Tensor  # (B, N, P, 6): (direction, moment) per patch centre, row-major; directions not unit
+    dit_features: torch.Tensor  # (B, N, P, C_dit)
+    direction_features: torch.Tensor  # (B, N, P, C_branch)
+    moment_features: torch.Tensor  # (B, N, P, C_branch)
+    quat_wxyz: torch.Tensor | None = None  # (B, N, 4) unit quaternion of R_world_from_cam (pose head)
+    t: torch.Tensor | None = None  # (B, N, 3) camera centre = translation of T_world_from_cam (pose head)
+    T_world_from_cam: torch.Tensor | None = None  # (B, N, 4, 4) from the pose head
+    render_uv: torch.Tensor | None = None  # (B, N, R, 2) integer pixel coordinates sampled for L_render
+    render_rgb: torch.Tensor | None = None  # (B, N, R, 3) predicted colours at render_uv
+
+    @property
+    def directions(self) -> torch.Tensor:
+        return self.rays[..., :3]
+
+    @property
+    def moments(self) -> torch.Tensor:
+        return self.rays[..., 3:]
+
+
+@dataclass
+class PosePrediction:
+    """Both pose estimates of a window, float64: the pose head's and the classical conversion of the rays."""
+
+    T_world_from_cam_head: torch.Tensor | None  # (B, N, 4, 4); None without a pose head
+    T_world_from_cam_classical: torch.Tensor  # (B, N, 4, 4)
+    rays: torch.Tensor  # (B, N, P, 6)
+
+
+class CameraRayTokenNet(nn.Module):
+    """The network of a :class:`ModelConfig`. ``load_pretrained``: read the encoder's weights file, if set
+    (a checkpoint rebuild passes False: its own state dict holds the encoder weights)."""
+
+    def __init__(self, cfg: ModelConfig, load_pretrained: bool = True):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.encoder = build_encoder(cfg, load_weights=load_pretrained)
+        self.dit = RayDiT(cfg.dit, self.encoder.out_dim, cfg.grid_size)
+        branch_dim = cfg.dit.branch_hidden or cfg.dit.hidden
+        self.ray_branches = RayBranches(cfg.dit.hidden, branch_dim, cfg.dit.branch_layers)
+        self.pose_head = PoseHead(cfg.pose, branch_dim) if cfg.pose_head else None
+        self.render_head = RenderHead(cfg.render, cfg.dit.hidden) if cfg.render_head else None
+        uv = torch.as_tensor(patch_centres_px(cfg.grid_size, cfg.image_size, cfg.image_size), dtype=torch.float32)
+        self.register_buffer("patch_uv", uv, persistent=False)  # (P, 2) pixel centres of the patches
+
+    # ------------------------------------------------------------------------------------------ forward
+
+    def check_inputs(self, images: torch.Tensor, K: torch.Tensor | None) -> None:
+        """Raise ``ValueError`` naming the argument for inputs the network cannot take."""
+        S, cfg = self.cfg.image_size, self.cfg
+        name = cfg.preset or "custom"
+        if not isinstance(images, torch.Tensor) or not images.is_floating_point():
+            raise ValueError(f"images must be a float tensor in [0, 1], got {getattr(images, 'dtype', type(images))}")
+        if images.dim() != 5 or images.shape[2] != 3 or images.shape[3:] != (S, S):
+            raise ValueError(f"images must be (B, N, 3, {S}, {S}) for model '{name}', got {tuple(images.shape)}")
+        N = images.shape[1]
+        if not 2 <= N <= cfg.max_images:
+            raise ValueError(f"images: the window must hold N in [2, {cfg.max_images}] images, got N = {N}")
+        if K is None:
+            raise ValueError("K (B, N, 3, 3) intrinsics in pixels of the network input are required")
+        if not isinstance(K, torch.Tensor) or tuple(K.shape) != (*images.shape[:2], 3, 3):
+            raise ValueError(f"K must be ({images.shape[0]}, {N}, 3, 3), got {tuple(getattr(K, 'shape', ()))}")
+        if images.device.type == "meta":  # shapes only (FLOP counting)
+            return
+        if not bool(torch.isfinite(images).all()):
+            raise ValueError("images contain NaN or inf")
+        lo, hi = float(images.amin()), float(images.amax())
+        if lo < -IMAGE_RANGE_TOL or hi > 1 + IMAGE_RANGE_TOL:
+            raise ValueError(f"images must be in [0, 1], got values in [{lo:.3g}, {hi:.3g}]")
+        if not bool(torch.isfinite(K).all()):
+            raise ValueError("K contains NaN or inf")
+        if bool((K[..., 0, 0] <= 0).any()) or bool((K[..., 1, 1] <= 0).any()):
+            raise ValueError("K must have positive focal lengths")
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None) -> RayTokenOutput:
+        """Predict rays and poses of B windows.
+
+        Args:
+            images: ``(B, N, 3, S, S)`` float in [0, 1], ``2 ≤ N ≤ max_images``.
+            K: ``(B, N, 3, 3)`` intrinsics in pixels of the S×S input.
+            render_rays: pixels per camera to render for L_render; None: ``cfg.loss.render_rays_per_image`` in
+                training mode when the render loss is on, else 0.
+        """
+        self.check_inputs(images, K)
+        cfg = self.cfg
+        B, N = images.shape[:2]
+        P = cfg.num_patches
+        if any(p.requires_grad for p in self.encoder.parameters()):
+            feats = self.encoder(images.flatten(0, 1))  # (B·N, C, G, G)
+        else:
+            with torch.no_grad():  # a frozen encoder needs no activations kept for backward
+                feats = self.encoder(images.flatten(0, 1))
+        feats = feats.flatten(2).transpose(1, 2).reshape(B, N, P, -1)  # (B, N, P, C), row-major patches
+        dit_features = self.dit(feats)  # (B, N, P, hidden)
+        fd, d, fm, m = self.ray_branches(dit_features)
+        out = RayTokenOutput(torch.cat([d, m], dim=-1), dit_features, fd, fm)
+        if self.pose_head is not None:
+            K_f = K.to(d)
+            patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame
+            quat, t = self.pose_head(fd, d, fm, m, patch_rays)
+            out.quat_wxyz, out.t = quat, t
+            out.T_world_from_cam = se3_from_Rt(rotmat_from_unit_quat_wxyz(quat), t)  # (B, N, 4, 4)
+        if render_rays is None:
+            on = self.training and self.render_head is not None and cfg.loss.render_weight > 0
+            render_rays = cfg.loss.render_rays_per_image if on else 0
+        if render_rays > 0:
+            if self.render_head is None:
+                raise ValueError("render_rays > 0 needs a model with render_head")
+            S = cfg.image_size
+            uv = torch.randint(0, S, (B, N, render_rays, 2), device=images.device).to(d)  # pixel centres
+            query = rays_from_cameras(K.to(d), out.T_world_from_cam, uv, validate=False)  # (B, N, R, 6)
+            rgb = self.render_head(query.reshape(B, N * render_rays, 6), dit_features)
+            out.render_uv, out.render_rgb = uv, rgb.reshape(B, N, render_rays, 3)
+        return out
+
+    # ------------------------------------------------------------------------------------------ poses
+
+    def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:
+        """``T_world_from_cam`` ``(B, N, 4, 4)`` float64 from the predicted rays by the classical conversion
+        (Procrustes rotation against the known K's patch rays + least-squares centre)."""
+        rays = out.rays.detach().double()
+        return cameras_from_rays(rays, K.to(rays), self.patch_uv.to(rays))
+
+    @torch.no_grad()
+    def predict(self, images: torch.Tensor, K: torch.Tensor) -> PosePrediction:
+        """Both pose estimates of B windows (no gradients; the caller chooses train/eval mode)."""
+        out = self(images, K, render_rays=0)
+        T_head = out.T_world_from_cam.double() if out.T_world_from_cam is not None else None
+        return PosePrediction(T_head, self.classical_poses(out, K), out.rays)
+
+    # ------------------------------------------------------------------------------------------ render
+
+    @torch.no_grad()
+    def render(self, outputs: RayTokenOutput, K_query: torch.Tensor, T_world_from_cam: torch.Tensor, height: int,
+               width: int, chunk: int = 4096, batch_index: int = 0) -> torch.Tensor:
+        """Render an ``(height, width, 3)`` image in [0, 1] for a query camera from a window's DiT features.
+
+        ``K_query`` (3, 3) in pixels of the height×width target; ``T_world_from_cam`` (4, 4) in the window's
+        normalised frame. Queries run in chunks of ``chunk`` pixels, so large images fit in memory.
+        """
+        if self.render_head is None:
+            raise ValueError("render needs a model with render_head")
+        if tuple(K_query.shape) != (3, 3) or tuple(T_world_from_cam.shape) != (4, 4):
+            raise ValueError(f"K_query must be (3, 3) and T_world_from_cam (4, 4), got {tuple(K_query.shape)}, "
+                             f"{tuple(T_world_from_cam.shape)}")
+        if height <= 0 or width <= 0 or chunk <= 0:
+            raise ValueError(f"height, width and chunk must be positive, got {height}, {width}, {chunk}")
+        feats = outputs.dit_features[batch_index : batch_index + 1]  # (1, N, P, C)
+        kv = self.render_head.prepare(feats)
+        v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                              indexing="ij")
+        uv = torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)  # (H·W, 2) pixel centres, row-major
+        # Rays in float64 (exact geometry), the network in its own dtype.
+        rays = rays_from_cameras(K_query.double().cpu(), T_world_from_cam.double().cpu(), uv)  # (H·W, 6)
+        rays = rays.to(device=feats.device, dtype=feats.dtype)
+        rgb = torch.cat([self.render_head.decode(rays[None, i : i + chunk], kv)[0] for i in range(0, len(rays), chunk)])
+        return rgb.reshape(height, width, 3)
+
+    # ------------------------------------------------------------------------------------------ info
+
+    def parameter_counts(self) -> dict[str, dict[str, int]]:
+        """``{part: {"total": n, "trainable": n}}`` for encoder, dit, ray_branches, pose_head, render_head, all."""
+        parts: dict[str, nn.Module | None] = {
+            "encoder": self.encoder,
+            "dit": self.dit,
+            "ray_branches": self.ray_branches,
+            "pose_head": self.pose_head,
+            "render_head": self.render_head,
+        }
+        counts = {}
+        for name, mod in parts.items():
+            params = list(mod.parameters()) if mod is not None else []
+            counts[name] = {
+                "total": sum(p.numel() for p in params),
+                "trainable": sum(p.numel() for p in params if p.requires_grad),
+            }
+        counts["all"] = {k: sum(c[k] for c in counts.values()) for k in ("total", "trainable")}
+        return counts
+
+
+def window_flops(model: CameraRayTokenNet, n_images: int, batch: int = 1) -> int:
+    """FLOPs of one forward pass over ``batch`` windows of ``n_images`` (``torch.utils.flop_counter``).
+
+    Runs on the model's device; build the model on the ``meta`` device to count without computing.
+    Attention is counted on every backend (the CPU flash kernel has no formula in torch's table).
+    """
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    def _sdpa(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+        return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+    custom = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa}
+    S = model.cfg.image_size
+    ref = next(model.parameters())
+    images = torch.full((batch, n_images, 3, S, S), 0.5, device=ref.device, dtype=ref.dtype)
+    f = 0.8 * S
+    K = torch.tensor([[f, 0.0, (S - 1) / 2], [0.0, f, (S - 1) / 2], [0.0, 0.0, 1.0]], device=ref.device, dtype=ref.dtype)
+    K = K.expand(batch, n_images, 3, 3).clone()
+    counter = FlopCounterMode(display=False, custom_mapping=custom)
+    with torch.no_grad(), counter:
+        model(images, K, render_rays=0)
+    return int(counter.get_total_flops())
