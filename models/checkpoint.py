@@ -192,3 +192,13 @@ def _few(what: str, keys: list[str], n: int = 5) -> str:
         return f"no {what} keys"
     more = f", … (+{len(keys) - n})" if len(keys) > n else ""
     return f"{len(keys)} {what} keys ({', '.join(keys[:n])}{more})"
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, note: str | None = None) -> Path:
+    """Write an inference checkpoint: weights, config, step and data description of ``src`` without the
+    optimiser state (a third of the size). ``note`` (e.g. the training command) goes to ``extra["export_note"]``."""
+    model, meta = load_model(src)  # validates before anything is written
+    extra = {**meta.get("extra", {}), "exported_from": Path(src).name}
+    if note:
+        extra["export_note"] = note
+    return save_checkpoint(dst, model, None, meta.get("step", 0), meta.get("data_description"), extra)

@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("pipelines.train", "train the Camera Ray Token network"),
     "eval": ("pipelines.evaluate", "evaluate camera-pose accuracy (rotation@15°, centre@0.1) for N = 2…8"),
     "model-info": ("pipelines.model_info", "parameters and FLOPs of a preset or checkpoint"),
+    "export": ("pipelines.export", "write an inference checkpoint without the optimiser state"),
 }
 
 
