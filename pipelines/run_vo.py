@@ -74,6 +74,17 @@ def build_estimator(args: argparse.Namespace):
     return est, f"{Path(path).stem}-{args.pose_source}"
 
 
+def default_recording_path(sequence: str, model: str) -> Path:
+    """``recordings/<sequence>-<model>-<date-time>.rrd``, never an existing file."""
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = REPO_RECORDINGS / f"{sequence}-{model}-{stamp}.rrd"
+    k = 1
+    while path.exists():
+        path = REPO_RECORDINGS / f"{sequence}-{model}-{stamp}-{k}.rrd"
+        k += 1
+    return path
+
+
 def check_writable_dir(path: Path) -> None:
     from vo.errors import OutputError
 
@@ -102,8 +113,7 @@ def main(args: argparse.Namespace) -> int:
     estimator, model_name = build_estimator(args)
     out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
     check_writable_dir(out_dir)  # fail before the run, not after it
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    rrd = None if args.no_record else (args.save or REPO_RECORDINGS / f"{reader.name}-{model_name}-{stamp}.rrd")
+    rrd = None if args.no_record else (args.save or default_recording_path(reader.name, model_name))
     config = OdometryConfig(
         window_stride=args.window_stride,
         keyframes=KeyframePolicy(args.keyframes),

@@ -134,10 +134,10 @@ def test_unwritable_output_fails_before_the_run(synthetic_sequence, tmp_path, ca
     assert code != 0 and "cannot create the output folder" in err
 
 
-def test_opencv_frontend_on_synthetic_sequence(synthetic_sequence, tmp_path):
+def test_opencv_frontend_on_synthetic_sequence(tmp_path):
     from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
 
-    root, seq = synthetic_sequence
-    res = run_sequence(open_sequence(root), OpenCVWindowEstimator(8, FeatureKind.ORB), tmp_path)
-    r = res.comparison.ate
-    assert r.percent_of_path < 5.0, r.percent_of_path
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=48, width=320, height=240, seed=3))
+    write_tum_layout(seq, tmp_path / "seq")
+    res = run_sequence(open_sequence(tmp_path / "seq"), OpenCVWindowEstimator(8, FeatureKind.SIFT), tmp_path / "o")
+    assert res.comparison.ate.percent_of_path < 3.0

@@ -203,7 +203,8 @@ class VisualOdometry:
     def _process_window(self, frames: list[Frame]) -> None:
         t0 = time.perf_counter()
         est = self.estimator.estimate(frames)
-        self.timings["frontend"] += time.perf_counter() - t0
+        frontend_s = time.perf_counter() - t0
+        self.timings["frontend"] += frontend_s
         t0 = time.perf_counter()
         T_win = np.array(est.T_win_from_cam, dtype=np.float64)
         ids = [f.index for f in frames]
@@ -238,7 +239,9 @@ class VisualOdometry:
         # Only this window's poses are refreshed (O(N), not O(graph)); finish() reads the whole graph.
         for i in ids:
             self.estimate[i] = self.graph.pose(i)
-        self.timings["graph"] += time.perf_counter() - t0
+        graph_s = time.perf_counter() - t0
+        self.timings["graph"] += graph_s
+        est.timings = {**est.timings, "frontend": frontend_s, "graph": graph_s}
         self.windows += 1
         est.frame_indices = ids
         est.T_win_from_cam = T_win

@@ -371,7 +371,7 @@ class Recorder:
             check_finite(T, "T_world_from_cam_gt")
             rec.log("world/camera/gt", _transform(T))
             # Only once there is a ground-truth pose: a frustum without one would sit at the world origin.
-            self._log_pinhole("world/camera/gt/image", K, (w, h), color=COLOR_GT, line_width=1.0)
+            self._log_pinhole("world/camera/gt/image", K, (w, h), color=COLOR_GT, line_width=-1.0)  # < 0: screen points
         rec.log("world/camera/est/image", self._encode(image))
 
         if time.perf_counter() - self._last_flush >= self.options.flush_interval_s:
@@ -558,14 +558,14 @@ class Recorder:
             self._rec.log(f"{prefix}/pred/{i}", _transform(T_pred[i]))
             self._rec.log(f"{prefix}/pred/{i}/image", rr.Pinhole(image_from_camera=Ki, resolution=[w, h],
                                                                  camera_xyz=rr.ViewCoordinates.RDF,
-                                                                 color=color, line_width=2.0))
+                                                                 color=color, line_width=-2.0))
             if img is not None:
                 self._rec.log(f"{prefix}/pred/{i}/image", self._encode(img))
             if T_gt is not None:
                 self._rec.log(f"{prefix}/gt/{i}", _transform(T_gt[i]))
                 self._rec.log(f"{prefix}/gt/{i}/image", rr.Pinhole(
                     image_from_camera=Ki, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
-                    color=(*color.tolist(), GT_ALPHA), line_width=1.0))
+                    color=(*color.tolist(), GT_ALPHA), line_width=-1.0))
 
 
 def repair_rrd(src: Path | str, dst: Path | str) -> int:

@@ -81,11 +81,6 @@ class _RunHooks:
             k = row_of[i]
             T_gt = None if gt_aligned is None or np.isnan(gt_aligned[k]).any() else gt_aligned[k]
             rec.log_frame(i, f.timestamp, f.image, f.intrinsics.K, traj.T_world_from_cam[k], T_gt)
-            if T_gt is not None:
-                rec.log_scalars({
-                    "errors/translation": float(np.linalg.norm(traj.T_world_from_cam[k, :3, 3] - T_gt[:3, 3])),
-                    "errors/rotation_deg": float(geodesic_angle_deg(traj.T_world_from_cam[k, :3, :3], T_gt[:3, :3])),
-                })
             self.logged_frames.add(i)
         for i in [i for i in self.frames if i < est.frame_indices[0]]:
             del self.frames[i]  # frames skipped as non-keyframes: never logged with an image
@@ -107,6 +102,27 @@ class _RunHooks:
         for w in odo.warnings[len(getattr(self, "_warned", [])):]:
             rec.log_warning(w)
         self._warned = list(odo.warnings)
+
+
+def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict[int, np.ndarray]) -> None:
+    """The optimised state last: trajectory, graph, and per-frame errors against the finally aligned ground truth.
+
+    Errors are logged once, at the end: alignments of the short early prefixes are ill-determined.
+    """
+    rec.log_trajectory("est", traj.T_world_from_cam[:, :3, 3], traj.frame_indices)
+    rec.log_pose_graph({i: T[:3, 3] for i, T in odo.estimate.items()}, odo.graph.edges())
+    gt_aligned = _aligned_ground_truth(traj, ground_truth)
+    if gt_aligned is None:
+        return
+    ok = ~np.isnan(gt_aligned[:, 0, 0])
+    rec.log_trajectory("gt", gt_aligned[ok, :3, 3], traj.frame_indices[ok])
+    for k in np.flatnonzero(ok):
+        rec.set_index("frame", int(traj.frame_indices[k]))
+        T, G = traj.T_world_from_cam[k], gt_aligned[k]
+        rec.log_scalars({
+            "errors/translation_m": float(np.linalg.norm(T[:3, 3] - G[:3, 3])),
+            "errors/rotation_deg": float(geodesic_angle_deg(T[:3, :3], G[:3, :3])),
+        })
 
 
 def _aligned_ground_truth(traj: Trajectory, ground_truth: dict[int, np.ndarray]) -> np.ndarray | None:
@@ -169,8 +185,7 @@ def run_sequence(
         writer.close()
     if recorder is not None and recorder.enabled:
         t0 = time.perf_counter()
-        recorder.log_trajectory("est", traj.T_world_from_cam[:, :3, 3], traj.frame_indices)
-        recorder.log_pose_graph({i: T[:3, 3] for i, T in odo.estimate.items()}, odo.graph.edges())
+        _record_final(recorder, traj, odo, reader.ground_truth)
         hooks.record_s += time.perf_counter() - t0
     total_s = time.perf_counter() - t_start
 
