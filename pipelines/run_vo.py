@@ -68,7 +68,7 @@ def build_estimator(args: argparse.Namespace):
 
     path = args.checkpoint or DEFAULT_CHECKPOINT
     model, _ = load_model(path, device=args.device)
-    render_every = 0 if args.no_record else 4
+    render_every = 0 if args.no_record else 8
     est = NetworkWindowEstimator(model, args.window, PoseSource(args.pose_source), device=args.device,
                                  render_every=render_every)
     return est, f"{Path(path).stem}-{args.pose_source}"

@@ -11,7 +11,7 @@ The entity tree mirrors the frame tree::
     world/graph/{edges,nodes}   pose graph: LineStrips3D segments + Points3D
     world/rays                  Arrows3D of predicted rays from the camera centres
     fields/{direction,moment}   ray fields as colour images (the paper's Figure 4a)
-    render/{current,novel}      render-head reconstructions
+    render/{input,current,novel} render-head reconstructions beside the network input
     metrics/...                 Scalars time series (errors, ``metrics/timing/<stage>`` in ms)
     log                         TextLog
 
@@ -181,6 +181,7 @@ def vo_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.Grid(
                     rrb.Spatial2DView(origin="world/camera/est/image", name="input"),
+                    rrb.Spatial2DView(origin="render/input", name="network input"),
                     rrb.Spatial2DView(origin="render/current", name="render (current)"),
                     rrb.Spatial2DView(origin="render/novel", name="render (novel view)"),
                     rrb.Spatial2DView(origin="fields/direction", name="ray directions"),
@@ -484,12 +485,13 @@ class Recorder:
 
     @_timed
     def log_render(self, name: str, image: np.ndarray) -> None:
-        """A render-head image at ``render/<name>`` (``current``: the input frame; ``novel``: a novel view).
+        """A render-head image at ``render/<name>``: ``current`` (the current frame re-rendered), ``novel`` (a
+        view nobody captured), or ``input`` (the network's input of the current frame, to compare with).
 
         ``image`` (H, W, 3) uint8 or float in [0, 1].
         """
-        if name not in ("current", "novel"):
-            raise ValueError(f"name must be 'current' or 'novel', got {name!r}")
+        if name not in ("input", "current", "novel"):
+            raise ValueError(f"name must be 'input', 'current' or 'novel', got {name!r}")
         self._rec.log(f"render/{name}", self._encode(_as_image_u8(image, "image")))
 
     @_timed
