@@ -1,0 +1,84 @@
+"""Synthetic training windows (:func:`vo.synth.sample_window`), both scene families mixed by a ratio.
+
+Each window is a fresh random scene rendered on the fly at the model's input size with a random field of view,
+so no crop jitter is applied. Evaluation scenes come from :func:`synthetic_scenes` (object scenes by seed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.data.scenes import FrameSet
+from models.data.windows import Window
+from vo.errors import ConfigError
+
+__all__ = ["SyntheticScene", "SyntheticSource", "synthetic_scenes"]
+
+
+@dataclass
+class SyntheticSource:
+    """Windows of ``image_size``² views: an object orbit with probability ``object_ratio``, else a walk."""
+
+    image_size: int
+    object_ratio: float = 0.5
+    name: str = "synthetic"
+
+    def __post_init__(self):
+        if not 0.0 <= self.object_ratio <= 1.0:
+            raise ConfigError(f"object_ratio must be in [0, 1], got {self.object_ratio}")
+
+    def sample(self, rng: np.random.Generator, num_frames: int) -> Window:
+        from vo.synth import SceneKind, sample_window
+
+        kind = SceneKind.OBJECT if rng.random() < self.object_ratio else SceneKind.TRAJECTORY
+        seed = int(rng.integers(2**63 - 1))
+        w = sample_window(seed, kind, n_frames=num_frames, size=self.image_size)
+        return Window(list(w.images), w.K, w.T_world_from_cam, None, name=f"synthetic-{kind.value}-{seed}",
+                      category=f"synthetic_{kind.value}", augment=False)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "object_ratio": self.object_ratio, "image_size": self.image_size}
+
+
+class SyntheticScene:
+    """An object scene rendered on first use (``num_frames`` square views) and dropped by :meth:`release`, so
+    an evaluation over many seeds holds one scene's images at a time."""
+
+    def __init__(self, seed: int, image_size: int, num_frames: int = 16):
+        self.seed = int(seed)
+        self.image_size = int(image_size)
+        self.name = f"synthetic-object-{self.seed}"
+        self.category = "synthetic_object"
+        self._num_frames = int(num_frames)
+        self._frames: FrameSet | None = None
+
+    def _rendered(self) -> FrameSet:
+        if self._frames is None:
+            from vo.synth import SceneKind, SynthConfig, generate_sequence
+
+            seq = generate_sequence(SynthConfig(scene=SceneKind.OBJECT, frames=self._num_frames,
+                                                width=self.image_size, height=self.image_size, seed=self.seed))
+            self._frames = FrameSet(self.name, self.category, list(seq.images), seq.K, seq.T_world_from_cam,
+                                    augment=False)
+        return self._frames
+
+    @property
+    def num_frames(self) -> int:
+        return self._num_frames
+
+    @property
+    def T_world_from_cam(self) -> np.ndarray:
+        return self._rendered().T_world_from_cam
+
+    def window(self, indices) -> Window:
+        return self._rendered().window(indices)
+
+    def release(self) -> None:
+        self._frames = None
+
+
+def synthetic_scenes(seeds: range, image_size: int, num_frames: int = 16) -> list[SyntheticScene]:
+    """Object scenes (:class:`vo.synth.SceneKind.OBJECT`), one per seed, ``num_frames`` square views each."""
+    return [SyntheticScene(seed, image_size, num_frames) for seed in seeds]
