@@ -42,6 +42,7 @@ from models.config import (
     convnext_stage,
     small_cnn_stages,
 )
+from models.dit import SelfAttention  # qkv + proj: the DINOv2 key layout
 from vo.errors import CheckpointError
 
 log = logging.getLogger(__name__)
@@ -215,20 +216,6 @@ class _LayerScale(nn.Module):
         return x * self.gamma
 
 
-class _Attention(nn.Module):
-    def __init__(self, dim: int, heads: int):
-        super().__init__()
-        self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, T, C = x.shape
-        q, k, v = self.qkv(x).reshape(B, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v)  # (B, heads, T, C / heads)
-        return self.proj(y.transpose(1, 2).reshape(B, T, C))
-
-
 class _Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int, act: nn.Module | None = None):
         super().__init__()
@@ -244,7 +231,7 @@ class _ViTBlock(nn.Module):
     def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
-        self.attn = _Attention(dim, heads)
+        self.attn = SelfAttention(dim, heads)
         self.ls1 = _LayerScale(dim)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = _Mlp(dim, int(dim * mlp_ratio))

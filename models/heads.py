@@ -22,24 +22,6 @@ from torch import nn
 from models.config import PoolingMode, PoseBlock, PoseHeadConfig, RenderHeadConfig
 from models.dit import Mlp
 
-
-def rotmat_from_unit_quat_wxyz(q: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, 3)`` from unit quaternions ``(..., 4)`` (w, x, y, z).
-
-    Unlike :func:`vo.geometry.rotmat_from_quat_wxyz` it does no host-side checks, so it runs inside a forward
-    pass on any device (including ``meta`` for FLOP counting); the pose head guarantees unit length.
-    """
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
-
-
 # --------------------------------------------------------------------------------------------- ray branches
 
 

@@ -21,8 +21,8 @@ from torch import nn
 from models.config import ModelConfig
 from models.dit import RayDiT
 from models.encoders import build_encoder
-from models.heads import PoseHead, RayBranches, RenderHead, rotmat_from_unit_quat_wxyz
-from vo.geometry import se3_from_Rt
+from models.heads import PoseHead, RayBranches, RenderHead
+from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
 
 log = logging.getLogger(__name__)

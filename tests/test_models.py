@@ -25,11 +25,17 @@ from models.config import (
 )
 from models.dit import IMAGE_INDEX_BASE, RayDiT, sinusoid_encoding
 from models.encoders import ConvNeXtTinyEncoder, Dinov2ViTS14Encoder, build_encoder
-from models.heads import fourier_embedding, rotmat_from_unit_quat_wxyz
+from models.heads import fourier_embedding
 from models.losses import compute_losses, gather_pixels, geo_loss, psnr, ray_loss
 from models.network import CameraRayTokenNet, RayTokenOutput, window_flops
 from vo.errors import CheckpointError, ConfigError
-from vo.geometry import geodesic_angle_deg, quat_wxyz_from_rotmat, se3_from_Rt, so3_exp
+from vo.geometry import (
+    geodesic_angle_deg,
+    quat_wxyz_from_rotmat,
+    rotmat_from_unit_quat_wxyz,
+    se3_from_Rt,
+    so3_exp,
+)
 from vo.normalize import normalize_sequence
 from vo.rays import cameras_from_rays, patch_centres_px, rays_from_cameras
 

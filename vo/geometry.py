@@ -160,14 +160,13 @@ def geodesic_angle_deg(R_a: Array, R_b: Array) -> Array:
 # --------------------------------------------------------------------------------------------- quaternions
 
 
-@_numpy_in_torch
-def rotmat_from_quat_wxyz(quat_wxyz: Array) -> Array:
-    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in w, x, y, z order (normalised first)."""
-    check_shape(quat_wxyz, (4,), "quat_wxyz")
-    n = quat_wxyz.norm(dim=-1, keepdim=True)
-    if n.numel() and float(n.amin()) < 1e-12:
-        raise ValueError("quat_wxyz has zero length")
-    w, x, y, z = (quat_wxyz / n).unbind(-1)
+def rotmat_from_unit_quat_wxyz(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (w, x, y, z), torch only.
+
+    No host-side checks, so it runs inside a forward pass on any device (``meta`` included); callers
+    guarantee unit length.
+    """
+    w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
             1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -175,7 +174,17 @@ def rotmat_from_quat_wxyz(quat_wxyz: Array) -> Array:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).reshape(*quat_wxyz.shape[:-1], 3, 3)  # fmt: skip
+    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
+
+
+@_numpy_in_torch
+def rotmat_from_quat_wxyz(quat_wxyz: Array) -> Array:
+    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in w, x, y, z order (normalised first)."""
+    check_shape(quat_wxyz, (4,), "quat_wxyz")
+    n = quat_wxyz.norm(dim=-1, keepdim=True)
+    if n.numel() and float(n.amin()) < 1e-12:
+        raise ValueError("quat_wxyz has zero length")
+    return rotmat_from_unit_quat_wxyz(quat_wxyz / n)
 
 
 def _quat_wxyz_from_rotmat(R: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,8 @@ from vo.errors import InputError, OutputError
 from vo.geometry import check_pose, quat_xyzw_from_rotmat, rotmat_from_quat_xyzw, se3_from_Rt
 
 
-def _rows(path: Path) -> list[tuple[int, list[str]]]:
+def read_rows(path: Path, sep: str | None = None) -> list[tuple[int, list[str]]]:
+    """Non-empty, non-comment (``#``) lines of a text file as ``(line number, fields)``; ``sep`` as ``str.split``."""
     if not path.is_file():
         raise InputError("file not found", path)
     try:
@@ -27,7 +28,13 @@ def _rows(path: Path) -> list[tuple[int, list[str]]]:
     for lineno, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
-            rows.append((lineno, line.replace(",", " ").split()))
+            rows.append((lineno, [f.strip() for f in line.split(sep)]))
+    return rows
+
+
+def _rows(path: Path) -> list[tuple[int, list[str]]]:
+    # Pose files are whitespace- or comma-separated.
+    rows = [(n, " ".join(f).replace(",", " ").split()) for n, f in read_rows(path)]
     if not rows:
         raise InputError("no poses in file", path)
     return rows

@@ -26,6 +26,7 @@ import yaml
 
 from vo.errors import ConfigError, InputError
 from vo.frames import CameraIntrinsics, Frame
+from vo.trajio import read_rows  # noqa: F401  (re-exported: the readers parse their text files with it)
 
 log = logging.getLogger(__name__)
 
@@ -376,22 +377,6 @@ def require_coverage(ground_truth: dict[int, np.ndarray], gt_path: Path, detail:
     """InputError when a ground-truth file associates with no frame at all."""
     if not ground_truth:
         raise InputError(f"ground truth covers no frame ({detail})", gt_path)
-
-
-def read_rows(path: Path, sep: str | None = None) -> list[tuple[int, list[str]]]:
-    """Non-empty, non-comment lines of a text file as ``(line number, fields)``."""
-    if not path.is_file():
-        raise InputError("file not found", path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read ({e.__class__.__name__})", path) from None
-    rows = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if line and not line.startswith("#"):
-            rows.append((lineno, [f.strip() for f in line.split(sep)]))
-    return rows
 
 
 def parse_float(text: str, path: Path, lineno: int) -> float:
