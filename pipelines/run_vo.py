@@ -40,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     be.add_argument("--rotation-sigma-deg", type=float, default=1.0)
     be.add_argument("--translation-sigma-rel", type=float, default=0.05)
     be.add_argument("--huber", type=float, default=3.5, help="Huber threshold (0: no robust kernel)")
+    be.add_argument("--sim3", action="store_true", help="Sim(3) pose graph: lets the optimiser absorb scale drift")
     out = p.add_argument_group("output")
     out.add_argument("--out", type=Path, default=None, help="output folder (default runs/<sequence>-<frontend>)")
     out.add_argument("--align", choices=["sim3", "se3", "scale", "none"], default="sim3",
@@ -121,7 +122,7 @@ def main(args: argparse.Namespace) -> int:
         sigma_mode=SigmaMode(args.sigma_mode),
         rotation_sigma_deg=args.rotation_sigma_deg,
         translation_sigma_rel=args.translation_sigma_rel,
-        graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None),
+        graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None, use_sim3=args.sim3),
     )
     recorder = Recorder(rrd, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
                         spawn=args.spawn, enabled=not args.no_record)

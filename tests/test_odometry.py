@@ -141,3 +141,13 @@ def test_opencv_frontend_on_synthetic_sequence(tmp_path):
     write_tum_layout(seq, tmp_path / "seq")
     res = run_sequence(open_sequence(tmp_path / "seq"), OpenCVWindowEstimator(8, FeatureKind.SIFT), tmp_path / "o")
     assert res.comparison.ate.percent_of_path < 3.0
+
+
+def test_sim3_graph_keeps_exact_windows_exact(synthetic_sequence, tmp_path):
+    root, seq = synthetic_sequence
+    out = tmp_path / "sim3"
+    assert vo_main(["run", str(root), "--frontend", "oracle", "--sim3", "--out", str(out), "--no-record",
+                    "--no-progress"]) == 0
+    _, T = read_tum(out / "trajectory.tum")
+    r = ate(T, gt_of(seq), Alignment.SIM3)
+    assert r.rmse / r.path_length * 100 < 0.1
