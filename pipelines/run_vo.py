@@ -31,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--window", type=int, default=None, help="frames per window (default: the model's maximum, 8)")
     fe.add_argument("--window-stride", type=int, default=None, help="keyframes between window starts (default N/2)")
     fe.add_argument("--features", choices=["orb", "sift"], default="orb", help="OpenCV front-end features")
+    fe.add_argument("--max-features", type=int, default=4000, help="OpenCV front-end features per frame")
     fe.add_argument("--keyframes", choices=["all", "parallax"], default="all", help="keyframe selection")
     fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
     fe.add_argument("--device", default="cpu", help="torch device for the network")
@@ -63,7 +64,8 @@ def build_estimator(args: argparse.Namespace):
     if args.frontend == "oracle":
         return GroundTruthEstimator(args.window or 8), "oracle"
     if args.frontend == "opencv":
-        return OpenCVWindowEstimator(args.window or 8, FeatureKind(args.features)), f"opencv-{args.features}"
+        est = OpenCVWindowEstimator(args.window or 8, FeatureKind(args.features), max_features=args.max_features)
+        return est, f"opencv-{args.features}"
     from models.checkpoint import load_model
     from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
 

@@ -29,7 +29,7 @@ class FeatureKind(StrEnum):
 class OpenCVWindowEstimator:
     """Window poses from feature geometry. ``window_size`` frames per window; features cached per frame."""
 
-    def __init__(self, window_size: int = 8, features: FeatureKind = FeatureKind.ORB, max_features: int = 2000,
+    def __init__(self, window_size: int = 8, features: FeatureKind = FeatureKind.ORB, max_features: int = 4000,
                  ratio: float = 0.8, ransac_px: float = 1.0):
         self.window_size = window_size
         self.kind = FeatureKind(features)
