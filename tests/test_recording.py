@@ -8,15 +8,14 @@ import socket
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
+from rrd_rows import read_rows
 
 from vo.errors import OutputError
 from vo.frames import CameraIntrinsics
@@ -41,27 +40,11 @@ NUM_FRAMES = 10
 G = 8
 W, H = 96, 64
 INTR = CameraIntrinsics(fx=80.0, fy=80.0, cx=47.5, cy=31.5, width=W, height=H)
-ROW_ID = "rerun.controls.RowId"
 
 
 # --------------------------------------------------------------------------------------------- helpers
 
 
-def read_rows(path: Path) -> dict[str, list[dict]]:
-    """entity path → rows (a dict per row and chunk: component → value, timelines as int64), in log order."""
-    rows: dict[str, list[dict]] = defaultdict(list)
-    for chunk in RrdReader(path).stream().to_chunks():
-        rb = chunk.to_record_batch()
-        cols = {}
-        for name, col in zip(rb.schema.names, rb.columns, strict=True):
-            if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
-                col = col.cast(pa.int64())
-            cols[name] = col.to_pylist()
-        for i in range(rb.num_rows):
-            rows[chunk.entity_path].append({k: v[i] for k, v in cols.items()} | {"static": chunk.is_static})
-    for entity_rows in rows.values():
-        entity_rows.sort(key=lambda r: r[ROW_ID])  # TUIDs sort in creation order
-    return rows
 
 
 def with_component(rows: list[dict], component: str) -> list[dict]:

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import json
 import re
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
+from rrd_rows import read_rows
 
 from pipelines.cli import main as vo_main
 from vo.mcap_export import TF_TOPIC, ns_from_seconds, read_mcap_poses
@@ -25,26 +24,10 @@ from vo.trajio import read_tum
 
 NUM_FRAMES = 32
 W, H = 160, 120
-ROW_ID = "rerun.controls.RowId"
 F32_RTOL = 2.0**-23  # one float32 ulp, relative
 TUM_ATOL = 1e-9  # trajectory.tum has 9 decimals
 
 
-def read_rows(path: Path) -> dict[str, list[dict]]:
-    """entity path → rows (component → value, timelines as int64, ``static``), in log order."""
-    rows: dict[str, list[dict]] = defaultdict(list)
-    for chunk in RrdReader(path).stream().to_chunks():
-        rb = chunk.to_record_batch()
-        cols = {}
-        for name, col in zip(rb.schema.names, rb.columns, strict=True):
-            if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
-                col = col.cast(pa.int64())
-            cols[name] = col.to_pylist()
-        for i in range(rb.num_rows):
-            rows[chunk.entity_path].append({k: v[i] for k, v in cols.items()} | {"static": chunk.is_static})
-    for entity_rows in rows.values():
-        entity_rows.sort(key=lambda r: r[ROW_ID])  # row ids (TUIDs) sort in creation order
-    return rows
 
 
 def with_component(rows: list[dict], component: str) -> list[dict]:
