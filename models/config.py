@@ -47,6 +47,7 @@ class EncoderName(StrEnum):
     DINOV2_VITS14 = "dinov2_vits14"
     CONVNEXT_TINY = "convnext_tiny"
     SMALL_CNN = "small_cnn"
+    PATCH_EMBED = "patch_embed"  # raw pixels of each patch, linearly embedded (a ViT stem without blocks)
 
 
 class EncoderFreeze(StrEnum):
@@ -171,6 +172,10 @@ class ModelConfig:
                 raise ConfigError("encoder.freeze = stages_0_1 applies to convnext_tiny only")
         elif enc.name is EncoderName.CONVNEXT_TINY:
             convnext_stage(self)
+        elif enc.name is EncoderName.PATCH_EMBED:
+            if self.image_size % self.grid_size:
+                raise ConfigError(f"patch_embed needs image_size divisible by grid_size, got "
+                                  f"{self.image_size}/{self.grid_size}")
         elif enc.name is EncoderName.SMALL_CNN:
             small_cnn_stages(self)
             if enc.freeze is EncoderFreeze.STAGES_0_1:

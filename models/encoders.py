@@ -490,6 +490,27 @@ class SmallCNNEncoder(ImageEncoder):
         return self.stages(x)
 
 
+class PatchEmbedEncoder(ImageEncoder):
+    """Each patch's raw pixels, linearly embedded (a strided convolution), layer-normalised per patch: ``(B, C, G, G)``.
+
+    Nothing is averaged away before the DiT, which compares the patches of all frames itself.
+    """
+
+    name = EncoderName.PATCH_EMBED
+
+    def __init__(self, image_size: int, grid_size: int, dim: int, proj_dim: int | None = None):
+        super().__init__(HALF, HALF, grid_size)
+        p = image_size // grid_size
+        self.patch = nn.Conv2d(3, dim, kernel_size=p, stride=p)
+        self.norm = nn.LayerNorm(dim)  # per patch, over channels
+        self.backbone_dim = dim
+        self._finish(proj_dim)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.patch(x)  # (B, C, G, G)
+        return self.norm(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
 # --------------------------------------------------------------------------------------------- factory
 
 
@@ -500,6 +521,8 @@ def build_encoder(cfg: ModelConfig, load_weights: bool = True) -> ImageEncoder:
         model: ImageEncoder = Dinov2ViTS14Encoder(cfg.grid_size, enc.proj_dim)
     elif enc.name is EncoderName.CONVNEXT_TINY:
         model = ConvNeXtTinyEncoder(cfg.grid_size, convnext_stage(cfg), enc.freeze, enc.proj_dim)
+    elif enc.name is EncoderName.PATCH_EMBED:
+        model = PatchEmbedEncoder(cfg.image_size, cfg.grid_size, enc.cnn_widths[-1], enc.proj_dim)
     elif enc.name is EncoderName.SMALL_CNN:
         small_cnn_stages(cfg)
         model = SmallCNNEncoder(cfg.grid_size, enc.cnn_widths, enc.cnn_convs_per_stage, enc.cnn_norm, enc.proj_dim)
@@ -507,7 +530,8 @@ def build_encoder(cfg: ModelConfig, load_weights: bool = True) -> ImageEncoder:
         raise ValueError(f"unknown encoder {enc.name}")
     if load_weights and enc.weights:
         model.load_backbone_weights(enc.weights)
-    elif enc.freeze is EncoderFreeze.ALL and enc.name is not EncoderName.SMALL_CNN and load_weights:
+    elif (enc.freeze is EncoderFreeze.ALL and enc.name not in (EncoderName.SMALL_CNN, EncoderName.PATCH_EMBED)
+          and load_weights):
         log.warning("%s is frozen but no weights file is set: its features are random", enc.name.value)
     if enc.freeze is EncoderFreeze.ALL:
         model.freeze_backbone()

@@ -649,3 +649,20 @@ def test_encoders_normalise_their_inputs(dinov2_source):
             torch.testing.assert_close(enc(x), enc.features((x - m) / s), atol=1e-5, rtol=1e-5)
         # Statistics are not weights: the state dicts keep the public layouts.
         assert not any(k.startswith("pixel_") for k in enc.state_dict())
+
+
+def test_patch_embed_encoder_keeps_each_patch_content():
+    cfg = get_preset("small")
+    cfg.encoder = EncoderConfig(name=EncoderName.PATCH_EMBED, cnn_widths=(64,))
+    cfg.validate()
+    enc = build_encoder(cfg)
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, cfg.image_size, cfg.image_size)
+    f = enc(x)
+    assert f.shape == (2, 64, cfg.grid_size, cfg.grid_size)
+    # Changing the pixels of one patch changes that patch's feature and no other.
+    y = x.clone()
+    p = cfg.image_size // cfg.grid_size
+    y[:, :, :p, :p] = torch.rand(2, 3, p, p)
+    d = (enc(y) - f).abs().sum(1)  # (2, G, G)
+    assert bool((d[:, 0, 0] > 1e-3).all()) and float(d.flatten(1)[:, 1:].max()) < 1e-5
