@@ -658,11 +658,13 @@ def test_patch_embed_encoder_keeps_each_patch_content():
     enc = build_encoder(cfg)
     torch.manual_seed(0)
     x = torch.rand(2, 3, cfg.image_size, cfg.image_size)
-    f = enc(x)
+    with torch.no_grad():
+        f = enc(x)
     assert f.shape == (2, 64, cfg.grid_size, cfg.grid_size)
     # Changing the pixels of one patch changes that patch's feature and no other.
     y = x.clone()
     p = cfg.image_size // cfg.grid_size
     y[:, :, :p, :p] = torch.rand(2, 3, p, p)
-    d = (enc(y) - f).abs().sum(1)  # (2, G, G)
+    with torch.no_grad():
+        d = (enc(y) - f).abs().sum(1)  # (2, G, G)
     assert bool((d[:, 0, 0] > 1e-3).all()) and float(d.flatten(1)[:, 1:].max()) < 1e-5
