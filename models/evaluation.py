@@ -61,11 +61,12 @@ __all__ = [
 METHOD_OURS = "ours"
 METHOD_CLASSICAL = "classical"
 METHOD_BASELINE = "ray_regression*"
+METHOD_NO_MOTION = "no_motion"
 ROTATION_METRIC = "rotation@15"
 CENTRE_METRIC = "center@0.1"
 NUM_SETS = "num_sets"
 METHOD_LABELS = {METHOD_OURS: "Ours (pose head)", METHOD_CLASSICAL: "Ours, classical conversion",
-                 METHOD_BASELINE: "Ray Regression*"}
+                 METHOD_BASELINE: "Ray Regression*", METHOD_NO_MOTION: "All cameras equal (no-motion prior)"}
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,22 @@ class Predictor(Protocol):
     image_size: int
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]: ...
+
+
+class NoMotionPredictor:
+    """The reference a learned model must beat: every camera of a set predicted at the same rotation, with
+    centres a hair apart on a line (so the similarity alignment is defined). Reads nothing of the input."""
+
+    methods = (METHOD_NO_MOTION,)
+
+    def __init__(self, image_size: int):
+        self.image_size = image_size
+
+    def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        B, N = batch["images"].shape[:2]
+        T = np.tile(np.eye(4), (B, N, 1, 1))
+        T[..., 2, 3] = 1e-3 * np.arange(N)
+        return {METHOD_NO_MOTION: T}
 
 
 class ModelPredictor:
@@ -379,10 +396,11 @@ def _load(path: Path, device: str, what: str):
 def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
                         baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
                         data_options=None, device: str | None = None, record: str | Path | None = None,
-                        progress: bool = False, synthetic_frames: int = 16) -> EvalResult:
+                        progress: bool = False, synthetic_frames: int = 16,
+                        no_motion: bool = False) -> EvalResult:
     """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
     (``synthetic:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``), with ``ray_regression*`` from
-    ``baseline_checkpoint`` when given."""
+    ``baseline_checkpoint`` when given and the no-motion reference row with ``no_motion``."""
     from models.data import DataOptions, load_eval_scenes
     from models.estimator import DEFAULT_CHECKPOINT
 
@@ -398,6 +416,8 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
         predictors.append(ModelPredictor(base, device, names={METHOD_CLASSICAL: METHOD_BASELINE}))
         description["baseline_checkpoint"] = str(baseline_checkpoint)
         description["baseline_step"] = base_meta.get("step")
+    if no_motion:
+        predictors.append(NoMotionPredictor(model.cfg.image_size))
     data_options = data_options or DataOptions(crop=options.crop)
     scenes = load_eval_scenes(source, model.cfg.image_size, options=data_options,
                               min_frames=max(options.num_frames), synthetic_frames=synthetic_frames)

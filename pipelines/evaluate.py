@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="synthetic:SEED0-SEED1 (object scenes, inclusive) | co3d:ROOT (test split) | "
                              "nerf:PATH (transforms.json set, one scene) | seq:PATH (any sequence with "
                              "ground truth)")
+    parser.add_argument("--no-motion", action="store_true",
+                        help="add the reference row of a predictor that puts every camera at the same pose")
     parser.add_argument("--baseline-checkpoint", type=Path, metavar="PATH",
                         help="a model trained without the pose head: adds the 'ray_regression*' rows")
     parser.add_argument("--json", type=Path, metavar="OUT", help="write {method: {metric: {N: value}}} as JSON")
@@ -52,7 +54,7 @@ def main(args: argparse.Namespace) -> int:
     result = evaluate_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
                                  options=options, data_options=data_options,
                                  device=args.device, record=args.save, progress=not args.no_progress,
-                                 synthetic_frames=args.synthetic_frames)
+                                 synthetic_frames=args.synthetic_frames, no_motion=args.no_motion)
     print(result.to_markdown(), end="")
     rate = result.windows / result.seconds if result.seconds > 0 else float("nan")
     print(f"{result.windows} windows in {result.seconds:.1f} s ({rate:.1f} windows/s)")

@@ -17,6 +17,7 @@ from models.evaluation import (
     ROTATION_METRIC,
     EvalOptions,
     ModelPredictor,
+    NoMotionPredictor,
     evaluate,
     orderings,
     write_outputs,
@@ -223,3 +224,20 @@ def test_nerf_set_is_one_scene_padded_to_square(vo_data):
     assert (images[:, :, :, :7] == 0).all() and (images[:, :, :, -7:] == 0).all()
     assert images[:, :, :, 7:25].mean() > 0.1
     assert K[0, 0, 0] == pytest.approx(scene.K[0, 0, 0] / 2)
+
+
+def test_no_motion_reference_scores_the_fraction_of_small_true_rotations():
+    from vo.metrics import relative_rotation_errors_deg
+
+    scene = _scene("orbit", "c", n=24)  # 15° between neighbours: only a few pairs are within 15°
+    result = evaluate([scene], [NoMotionPredictor(16)], EvalOptions(num_frames=(2, 8)))
+    table = result.to_json()["no_motion"][ROTATION_METRIC]
+    # By hand: identical predicted rotations score each pair by the size of its true relative rotation.
+    T = scene.T_world_from_cam
+    for n in (2, 8):
+        hits = total = 0
+        for o in orderings(scene.name, 24, 5):
+            e = relative_rotation_errors_deg(np.tile(np.eye(3), (n, 1, 1)), T[o[:n], :3, :3])
+            hits, total = hits + int((e < 15).sum()), total + e.size
+        assert table[str(n)] == pytest.approx(hits / total)
+    assert table["8"] < 0.2
