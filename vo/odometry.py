@@ -295,9 +295,9 @@ class VisualOdometry:
         first_pending = self.keyframes[0].index
         return sum(1 for i, _ in self.frames_seen if i < first_pending)
 
-    def trajectory(self, upto: int | None = None) -> Trajectory:
-        """Poses of the first ``upto`` input frames (all by default); non-keyframes interpolated on time."""
-        seen = self.frames_seen[: len(self.frames_seen) if upto is None else upto]
+    def trajectory(self, upto: int | None = None, start: int = 0) -> Trajectory:
+        """Poses of input frames ``start … upto − 1`` (all by default); non-keyframes interpolated on time."""
+        seen = self.frames_seen[start : len(self.frames_seen) if upto is None else upto]
         kf = np.array(sorted(self.estimate), dtype=np.int64)
         if len(kf) == 0:
             raise InputError("no frame has been posed yet")

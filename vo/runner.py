@@ -58,8 +58,8 @@ class _RunHooks:
 
     def __call__(self, odo: VisualOdometry, est: WindowEstimate) -> None:
         t0 = time.perf_counter()
-        traj = odo.trajectory(odo.posed_prefix())
-        for k in range(self.writer.count, len(traj.frame_indices)):
+        traj = odo.trajectory(odo.posed_prefix(), start=self.writer.count)  # only the frames not written yet
+        for k in range(len(traj.frame_indices)):
             self.writer.append(float(traj.timestamps[k]), traj.T_world_from_cam[k])
             if self.mcap is not None:
                 self.mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
