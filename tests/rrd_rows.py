@@ -26,3 +26,8 @@ def read_rows(path: Path) -> dict[str, list[dict]]:
     for entity_rows in rows.values():
         entity_rows.sort(key=lambda r: r[ROW_ID])  # row ids (TUIDs) sort in creation order
     return rows
+
+
+def with_component(rows: list[dict], component: str) -> list[dict]:
+    """The rows that hold ``component``."""
+    return [r for r in rows if r.get(component) is not None]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
-from rrd_rows import read_rows
+from rrd_rows import read_rows, with_component
 
 from vo.errors import OutputError
 from vo.frames import CameraIntrinsics
@@ -45,10 +45,6 @@ INTR = CameraIntrinsics(fx=80.0, fy=80.0, cx=47.5, cy=31.5, width=W, height=H)
 # --------------------------------------------------------------------------------------------- helpers
 
 
-
-
-def with_component(rows: list[dict], component: str) -> list[dict]:
-    return [r for r in rows if r.get(component) is not None]
 
 
 def look_at_circle(n: int, radius: float = 2.0) -> np.ndarray:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
-from rrd_rows import read_rows
+from rrd_rows import read_rows, with_component
 
 from pipelines.cli import main as vo_main
 from vo.mcap_export import TF_TOPIC, ns_from_seconds, read_mcap_poses
@@ -28,10 +28,6 @@ F32_RTOL = 2.0**-23  # one float32 ulp, relative
 TUM_ATOL = 1e-9  # trajectory.tum has 9 decimals
 
 
-
-
-def with_component(rows: list[dict], component: str) -> list[dict]:
-    return [r for r in rows if r.get(component) is not None]
 
 
 def vo_run(sequence: Path, out: Path, *extra: str) -> dict:
