@@ -36,11 +36,21 @@ from vo.posegraph import GraphConfig, PoseGraph
 log = logging.getLogger(__name__)
 
 
+class WindowQuality(StrEnum):
+    """How much of a window's geometry its estimator could determine."""
+
+    OK = "ok"
+    ROTATION_ONLY = "rotation_only"  # no usable parallax (pure rotation, no motion): rotations only
+    HELD = "held"  # nothing could be estimated: the window's frames keep the last known pose
+
+
 @dataclass
 class WindowEstimate:
     """Poses of a window's frames in a window frame of arbitrary scale (and optional extras for recordings).
 
     ``T_win_from_cam`` is ``(N, 4, 4)``; ``rays`` ``(N, P, 6)`` in the same frame when the estimator has them.
+    ``quality`` and ``warnings`` say what the estimator could not determine (the back-end honours them and
+    reports the warnings in the log, the recording and the summary).
     """
 
     frame_indices: list[int]
@@ -49,6 +59,8 @@ class WindowEstimate:
     grid_size: int | None = None
     renders: dict[str, np.ndarray] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    quality: WindowQuality = WindowQuality.OK
+    warnings: list[str] = field(default_factory=list)
 
 
 class WindowEstimator(Protocol):
