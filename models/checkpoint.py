@@ -22,7 +22,7 @@ import torch
 
 from models.config import ModelConfig
 from models.network import CameraRayTokenNet
-from vo.errors import CheckpointError, ConfigError, OutputError
+from vo.errors import CheckpointError, ConfigError, OutputError, missing_reason
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +127,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read and check a checkpoint dict; raises :class:`CheckpointError` naming the file and the reason."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
+        raise CheckpointError(f"{path}: {missing_reason(path, 'checkpoint not found')}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:

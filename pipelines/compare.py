@@ -35,6 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format-gt", choices=FORMATS, help="format of GT (default: by column count)")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    from pipelines.options import check_float
+
+    check_float(args, "--delta", lo=0.0, lo_open=True)
+    check_float(args, "--max-diff", lo=0.0, lo_open=True)
+
+
 def _read(path: Path, fmt: str | None):
     import numpy as np
 
@@ -72,6 +79,7 @@ def _row(name: str, stats: dict) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_arguments(args)
     import json
 
     from vo.errors import InputError, OutputError

@@ -19,9 +19,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from pipelines import run_vo
+    from pipelines.options import check_int
     from pipelines.synth import parse_size
     from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 
+    check_int(args, "--frames", lo=16)
+    check_int(args, "--seed", lo=0)
     width, height = parse_size(args.size)
     seq_dir = args.out / "sequence"
     run_vo.check_writable_dir(args.out)

@@ -42,7 +42,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    from pipelines.options import check_device, check_int
+
+    check_int(args, "--orderings", lo=1)
+    check_int(args, "--synthetic-frames", lo=2)
+    check_int(args, "--seed", lo=0)
+    check_device(args.device)
+
+
 def main(args: argparse.Namespace) -> int:
+    check_arguments(args)
     from models.data import CropMode, DataOptions
     from models.evaluation import EvalOptions, evaluate_checkpoint, write_outputs
 

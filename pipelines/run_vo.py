@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import logging
 import os
 from pathlib import Path
 
@@ -56,6 +57,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Every option's range, the device and the output paths, before anything is read or written."""
+    from pipelines.options import check_device, check_float, check_int
+    from vo.errors import ConfigError
+
+    check_int(args, "--start", lo=0)
+    check_int(args, "--stride", lo=1)
+    if args.end is not None and args.end <= args.start:
+        raise ConfigError(f"--end must be greater than --start ({args.start}), got {args.end}")
+    check_int(args, "--window", lo=2)
+    check_int(args, "--window-stride", lo=1)
+    if args.window is not None and args.window_stride is not None and args.window > 2 \
+            and args.window_stride > args.window - 2:
+        raise ConfigError(f"--window-stride {args.window_stride} leaves fewer than 2 frames shared by "
+                          f"consecutive windows of {args.window} (use at most {args.window - 2})")
+    check_int(args, "--max-features", lo=8)
+    check_float(args, "--min-parallax", lo=0.0, lo_open=True)
+    check_float(args, "--rotation-sigma-deg", lo=0.0, lo_open=True)
+    check_float(args, "--translation-sigma-rel", lo=0.0, lo_open=True)
+    check_float(args, "--huber", lo=0.0)
+    check_device(args.device)
+    for option, path in (("--save", args.save), ("--mcap", args.mcap)):
+        if path is not None:
+            check_output_file(path, option)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a folder")
+
+
+def check_output_file(path: Path, option: str) -> None:
+    from vo.errors import ConfigError
+
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder, not a file")
+    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise ConfigError(f"{option} {path}: {parent} is not a writable folder")
+
+
 def build_estimator(args: argparse.Namespace):
     """The window estimator the options ask for, and a short name of the model for output names."""
     from vo.odometry import GroundTruthEstimator
@@ -68,9 +107,13 @@ def build_estimator(args: argparse.Namespace):
         return est, f"opencv-{args.features}"
     from models.checkpoint import load_model
     from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
+    from vo.errors import ConfigError
 
     path = args.checkpoint or DEFAULT_CHECKPOINT
     model, _ = load_model(path, device=args.device)
+    if args.window is not None and args.window > model.cfg.max_images:
+        raise ConfigError(f"--window must be in 2…{model.cfg.max_images} for the model {path} "
+                          f"(its maximum window), got {args.window}")
     render_every = 0 if args.no_record else 8
     est = NetworkWindowEstimator(model, args.window, PoseSource(args.pose_source), device=args.device,
                                  render_every=render_every)
@@ -109,8 +152,9 @@ def main(args: argparse.Namespace) -> int:
     from vo.posegraph import GraphConfig
     from vo.readers import open_sequence
     from vo.recording import Recorder
-    from vo.runner import run_sequence
+    from vo.runner import partial_path, publish, run_sequence
 
+    check_arguments(args)
     reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
                            start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort)
     estimator, model_name = build_estimator(args)
@@ -126,19 +170,31 @@ def main(args: argparse.Namespace) -> int:
         translation_sigma_rel=args.translation_sigma_rel,
         graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None, use_sim3=args.sim3),
     )
-    recorder = Recorder(rrd, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
+    # The recording and the MCAP file are written beside their final names and moved there on success.
+    rrd_partial = None if rrd is None else partial_path(rrd)
+    mcap_partial = None if args.mcap is None else partial_path(args.mcap)
+    recorder = Recorder(rrd_partial, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
                         spawn=args.spawn, enabled=not args.no_record)
-    mcap = McapPoseWriter(args.mcap) if args.mcap else None
+    mcap = McapPoseWriter(mcap_partial) if args.mcap else None
     bar = None if args.no_progress else tqdm(total=len(reader), unit="frame", desc=f"vo run {reader.name}")
+    ok = False
     try:
         result = run_sequence(reader, estimator, out_dir, config, recorder=recorder, mcap=mcap,
                               alignment=Alignment(args.align), progress=bar)
+        ok = True
     finally:
         if bar is not None:
             bar.close()
         recorder.close()
         if mcap is not None:
             mcap.close()
+        for partial, final in ((rrd_partial, rrd), (mcap_partial, args.mcap)):
+            if partial is None or not partial.exists():
+                continue
+            if ok:
+                publish(partial, final)
+            else:
+                logging.getLogger("vo.runner").warning("this run's partial output: %s", partial)
     s = result.summary
     print(f"{reader.name}: {s['frames']} frames, {s['windows']} windows, {s['frames_per_s']:.1f} frames/s "
           f"({model_name})")
@@ -151,5 +207,7 @@ def main(args: argparse.Namespace) -> int:
         from vo.plots import plot_trajectory_comparison
 
         print(format_table(result.comparison.to_dict()))
-        plot_trajectory_comparison(result.comparison, out_dir / "comparison.png", title=f"{reader.name} ({model_name})")
+        png = out_dir / "comparison.png"
+        plot_trajectory_comparison(result.comparison, partial_path(png), title=f"{reader.name} ({model_name})")
+        publish(partial_path(png), png)
     return 0

@@ -36,7 +36,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    from pipelines.options import check_float, check_int
+
+    check_int(args, "--frames", lo=1)
+    check_int(args, "--seed", lo=0)
+    check_float(args, "--fov", lo=0.0, hi=179.0, lo_open=True)
+    check_float(args, "--fps", lo=0.0, lo_open=True)
+    parse_size(args.size)
+
+
 def main(args: argparse.Namespace) -> int:
+    check_arguments(args)
     from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 
     width, height = parse_size(args.size)

@@ -74,9 +74,26 @@ def _read_overrides(path: Path | None) -> dict:
     return d
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    from pipelines.options import check_device, check_float, check_int
+
+    check_int(args, "--steps", lo=1)
+    check_int(args, "--batch-size", lo=1)
+    check_int(args, "--ckpt-every", lo=1)
+    check_int(args, "--log-every", lo=1)
+    check_int(args, "--seed", lo=0)
+    check_int(args, "--workers", lo=0)
+    check_float(args, "--lr", lo=0.0, lo_open=True)
+    check_float(args, "--object-ratio", lo=0.0, hi=1.0)
+    check_float(args, "--render-weight", lo=0.0)
+    check_float(args, "--clip-grad", lo=0.0, lo_open=True)
+    check_device(args.device)
+
+
 def main(args: argparse.Namespace) -> int:
     import signal
 
+    check_arguments(args)
     from models.data import DataOptions
     from models.training import TrainOptions, train
 

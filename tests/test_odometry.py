@@ -92,9 +92,10 @@ def test_crash_keeps_every_pose_written_so_far(synthetic_sequence, tmp_path):
     root, seq = synthetic_sequence
     with pytest.raises(RuntimeError, match="crashed"):
         run_sequence(open_sequence(root), ExplodingEstimator(after=5), tmp_path)
-    ts, T = read_tum(tmp_path / "trajectory.tum")
+    ts, T = read_tum(tmp_path / "trajectory.partial.tum")
     # Five windows of 8 with stride 4: frames 0..19 have left the window and were written.
-    assert len(ts) >= 16 and len(read_kitti(tmp_path / "trajectory.kitti")) == len(ts)
+    assert len(ts) >= 16 and len(read_kitti(tmp_path / "trajectory.partial.kitti")) == len(ts)
+    assert not (tmp_path / "trajectory.tum").exists()  # final names only for a finished run
     r = ate(T, gt_of(seq)[: len(T)], Alignment.SIM3)
     assert r.rmse / r.path_length * 100 < 0.1
 

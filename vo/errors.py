@@ -6,13 +6,20 @@ a bug and keeps its traceback. Errors about bad input name the file (or argument
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+# ``np.float64(0.5)`` → ``0.5``: numpy ≥ 2 reprs of scalars that end up in messages through containers or !r.
+_NUMPY_SCALAR_REPR = re.compile(r"np\.(?:float|int|uint|bool|complex|str)\w*\(([^()]*)\)")
 
 
 class VOError(Exception):
     """Base of every error the command line reports as one line."""
 
     exit_code = 2
+
+    def __str__(self) -> str:
+        return _NUMPY_SCALAR_REPR.sub(r"\1", super().__str__())
 
 
 class InputError(VOError, ValueError):
@@ -45,3 +52,23 @@ class SolverError(VOError, RuntimeError):
 
 class OutputError(VOError, OSError):
     """An output path that cannot be written."""
+
+
+def missing_reason(path: str | Path, what: str = "no such file or folder") -> str:
+    """Why ``path`` cannot be opened: a symbolic-link loop, a broken link, or ``what`` when it does not exist."""
+    import errno
+    import os
+
+    try:
+        os.stat(path)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return "symbolic link loop"
+        if os.path.islink(path):
+            return f"broken symbolic link (to {os.readlink(path)})"
+        if e.errno == errno.EACCES:
+            return "permission denied"
+        if e.errno == errno.ENOTDIR:
+            return f"{what} (a parent is not a folder)"
+        return what
+    return what

@@ -27,7 +27,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from vo.errors import InputError
+from vo.errors import ConfigError, InputError
 from vo.frames import Frame
 from vo.geometry import relative_pose, se3_from_Rt, se3_inverse, so3_exp, so3_log
 from vo.normalize import normalize_sequence
@@ -130,11 +130,13 @@ class VisualOdometry:
         self.estimator = estimator
         self.cfg = config or OdometryConfig()
         self.N = int(estimator.window_size)
-        self.stride = self.cfg.window_stride or max(1, self.N // 2)
+        self.stride = max(1, self.N // 2) if self.cfg.window_stride is None else int(self.cfg.window_stride)
         if self.N < 2:
-            raise InputError(f"window size must be ≥ 2, got {self.N}")
+            raise ConfigError(f"window size must be ≥ 2, got {self.N}")
+        if self.stride < 1:
+            raise ConfigError(f"window stride must be ≥ 1, got {self.stride}")
         if self.stride > self.N - 2 and self.N > 2:
-            raise InputError(f"window stride {self.stride} leaves fewer than 2 overlapping frames (window {self.N})")
+            raise ConfigError(f"window stride {self.stride} leaves fewer than 2 overlapping frames (window {self.N})")
         self.graph = PoseGraph(self.cfg.graph)
         self.on_window = on_window
         self.frames_seen: list[tuple[int, float]] = []  # (index, timestamp) of every input frame, in order
@@ -145,6 +147,11 @@ class VisualOdometry:
         self.windows = 0
         self.timings: dict[str, float] = {"frontend": 0.0, "graph": 0.0, "keyframes": 0.0}
         self.warnings: list[str] = []
+        self.window_quality: dict[str, int] = {q.value: 0 for q in WindowQuality}
+        self.degenerate_frames: dict[str, int] = {"blank": 0, "repeated": 0}
+        self._thumbs: dict[int, np.ndarray] = {}  # keyframe → small grey image, for input-level degeneracy
+        self._last_thumb: np.ndarray | None = None
+        self._typical_step = 0.0  # mean keyframe step of the accepted windows (world units)
         self._last_scale = 1.0
         self._last_kf_gray: np.ndarray | None = None
         self._last_frame: Frame | None = None
@@ -156,10 +163,13 @@ class VisualOdometry:
         """Take one frame; runs a window through the estimator and the graph whenever one is complete."""
         if self.frames_seen and frame.index <= self.frames_seen[-1][0]:
             raise InputError(f"frame index {frame.index} is not after {self.frames_seen[-1][0]}", frame.path)
+        thumb = self._check_input(frame)
         self.frames_seen.append((frame.index, frame.timestamp))
         self._last_frame = frame
         t0 = time.perf_counter()
         is_kf = self._is_keyframe(frame)
+        if is_kf:
+            self._thumbs[frame.index] = thumb
         self.timings["keyframes"] += time.perf_counter() - t0
         if is_kf:
             self._add_keyframe(frame)
@@ -181,6 +191,9 @@ class VisualOdometry:
             # The tail: a last window ending at the last keyframe (it overlaps the previous one more than usual).
             self._process_window(list(self._recent))
             self.keyframes.clear()
+        if self.windows and self.window_quality[WindowQuality.HELD] == self.windows:
+            raise InputError(f"nothing could be estimated: all {self.windows} windows were rejected "
+                             f"({self.warnings[-1] if self.warnings else 'degenerate input'})")
         t0 = time.perf_counter()
         self.graph.optimize_batch()
         self.estimate = self.graph.estimate()
@@ -202,6 +215,39 @@ class VisualOdometry:
             return True
         return False
 
+    def _check_input(self, frame: Frame) -> np.ndarray:
+        """Tiny images are an error; blank frames and repeats of the previous frame are counted.
+
+        Returns the frame's thumbnail, which :meth:`_input_degeneracy` compares within a window.
+        """
+        h, w = frame.image.shape[:2]
+        if min(h, w) < MIN_IMAGE_SIDE:
+            raise InputError(f"frame {frame.index}: the image is {w}×{h} px, too small to estimate motion "
+                             f"(at least {MIN_IMAGE_SIDE}×{MIN_IMAGE_SIDE})", frame.path)
+        thumb = _thumbnail(frame.image)
+        if float(thumb.std()) < BLANK_STD:
+            self.degenerate_frames["blank"] += 1
+        elif self._last_thumb is not None and _same_image(thumb, self._last_thumb):
+            self.degenerate_frames["repeated"] += 1
+        self._last_thumb = thumb
+        return thumb
+
+    def _input_degeneracy(self, ids: list[int]) -> str | None:
+        """Why a window's images cannot give motion (all blank, or all the same picture); None if they can."""
+        thumbs = [self._thumbs.get(i) for i in ids]
+        if any(t is None for t in thumbs):
+            return None
+        span = f"frames {ids[0]}…{ids[-1]}"
+        if all(float(t.std()) < BLANK_STD for t in thumbs):
+            return f"window at frame {ids[0]}: {span} are blank (no texture); poses held"
+        if all(_same_image(a, b) for a, b in zip(thumbs[:-1], thumbs[1:], strict=True)):
+            return f"window at frame {ids[0]}: {span} are identical images (no motion); poses held"
+        return None
+
+    def _warn(self, message: str) -> None:
+        log.warning(message)
+        self.warnings.append(message)
+
     def _add_keyframe(self, frame: Frame) -> None:
         self.keyframes.append(frame)
         self._recent.append(frame)
@@ -213,25 +259,107 @@ class VisualOdometry:
     # ------------------------------------------------------------------------------------------- windows
 
     def _process_window(self, frames: list[Frame]) -> None:
+        ids = [f.index for f in frames]
         t0 = time.perf_counter()
-        est = self.estimator.estimate(frames)
+        reason = self._input_degeneracy(ids)
+        if reason is not None:  # the estimator is not asked: whatever it returned would be noise
+            est = WindowEstimate(ids, np.tile(np.eye(4), (len(ids), 1, 1)), quality=WindowQuality.HELD,
+                                 warnings=[reason])
+        else:
+            est = self._estimate(frames)
         frontend_s = time.perf_counter() - t0
         self.timings["frontend"] += frontend_s
         t0 = time.perf_counter()
-        T_win = np.array(est.T_win_from_cam, dtype=np.float64)
-        ids = [f.index for f in frames]
+        quality = self._judge(est, ids)
+        self.window_quality[quality] += 1
+        for w in est.warnings:
+            self._warn(w)
+        T_win = np.array(est.T_win_from_cam, dtype=np.float64) if quality is not WindowQuality.HELD \
+            else np.tile(np.eye(4), (len(ids), 1, 1))
         overlap = [k for k, i in enumerate(ids) if i in self.estimate]
-        if not self.estimate:
+        if self.estimate and not overlap:
+            raise InputError(f"window starting at frame {ids[0]} shares no frame with the estimate")
+        if quality is not WindowQuality.OK:
+            self._hold_window(ids, T_win, overlap)
+        elif not self.estimate:
             scale = 1.0 / max(np.linalg.norm(T_win[:, :3, 3] - T_win[0, :3, 3], axis=-1).max(), 1e-12)
             T_win[:, :3, 3] *= scale
             T_anchor = se3_inverse(T_win[0])  # frame 0 becomes the world frame
         else:
-            if not overlap:
-                raise InputError(f"window starting at frame {ids[0]} shares no frame with the estimate")
             scale = self._window_scale(T_win, ids, overlap)
             T_win[:, :3, 3] *= scale
             a = overlap[0]
             T_anchor = self.estimate[ids[a]] @ se3_inverse(T_win[a])
+        if quality is WindowQuality.OK:
+            self._add_window_factors(ids, T_win, overlap, T_anchor)
+        self.graph.update()
+        # Only this window's poses are refreshed (O(N), not O(graph)); finish() reads the whole graph.
+        for i in ids:
+            self.estimate[i] = self.graph.pose(i)
+        graph_s = time.perf_counter() - t0
+        self.timings["graph"] += graph_s
+        est.timings = {**est.timings, "frontend": frontend_s, "graph": graph_s}
+        self.windows += 1
+        est.frame_indices = ids
+        est.T_win_from_cam = T_win
+        est.quality = quality
+        if self.on_window is not None:
+            self.on_window(self, est)
+
+    def _estimate(self, frames: list[Frame]) -> WindowEstimate:
+        """The estimator's window; OpenCV failures on the input images become a one-line error naming them."""
+        try:
+            return self.estimator.estimate(frames)
+        except cv2.error as e:
+            reason = (e.err or str(e)).strip().splitlines()[-1] if str(e) else "OpenCV error"
+            raise InputError(f"frames {frames[0].index}…{frames[-1].index}: the front-end cannot use these "
+                             f"images ({reason})", frames[0].path) from None
+
+    def _judge(self, est: WindowEstimate, ids: list[int]) -> WindowQuality:
+        """The estimator's quality, downgraded when the poses are non-finite, not rigid, or do not translate."""
+        T = np.asarray(est.T_win_from_cam)
+        where = f"window at frame {ids[0]}"
+        if T.shape != (len(ids), 4, 4):
+            est.warnings.append(f"{where}: the estimate has shape {T.shape}, not ({len(ids)}, 4, 4); rejected")
+            return WindowQuality.HELD
+        if not np.isfinite(T).all():
+            est.warnings.append(f"{where}: non-finite pose estimate (NaN or inf); rejected, poses held")
+            return WindowQuality.HELD
+        R = T[:, :3, :3]
+        if np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-3 or (np.linalg.det(R) < 0).any():
+            est.warnings.append(f"{where}: the estimate has rotations that are not rotations; rejected, poses held")
+            return WindowQuality.HELD
+        quality = WindowQuality(est.quality)
+        if quality is WindowQuality.OK and np.linalg.norm(T[:, :3, 3] - T[:1, :3, 3], axis=-1).max() < 1e-9:
+            est.warnings.append(f"{where}: the estimate has no translation; rotations only")
+            return WindowQuality.ROTATION_ONLY
+        return quality
+
+    def _hold_window(self, ids: list[int], T_win: np.ndarray, overlap: list[int]) -> None:
+        """A window without usable translation: its new frames keep the position of the newest posed frame.
+
+        ROTATION_ONLY windows keep their relative rotations; HELD ones (identity ``T_win``) keep the rotation
+        too. Only edges from that frame to the new ones are added: the window says nothing about the rest.
+        """
+        if not self.estimate:
+            a = 0
+            self.graph.add_initial(ids[0], np.eye(4))
+            self.graph.add_prior(ids[0], np.eye(4))
+            self.estimate[ids[0]] = np.eye(4)
+        else:
+            a = overlap[-1]
+        T_a = self.estimate[ids[a]]
+        step = self._typical_step if self._typical_step > 0 else 1.0 / self.N
+        sigmas = np.array([np.deg2rad(self.cfg.rotation_sigma_deg)] * 3 + [self.cfg.translation_sigma_rel * step] * 3)
+        for k, i in enumerate(ids):
+            if i in self.estimate:
+                continue
+            T_ak = se3_from_Rt(T_win[a, :3, :3].T @ T_win[k, :3, :3], np.zeros(3))
+            self.graph.add_initial(i, T_a @ T_ak)
+            self.graph.add_between(ids[a], i, T_ak, sigmas)
+
+    def _add_window_factors(self, ids: list[int], T_win: np.ndarray, overlap: list[int],
+                            T_anchor: np.ndarray) -> None:
         sig_rot, sig_rel = self._sigmas(T_win, ids, overlap)
         first_window = not self.estimate
         for k, i in enumerate(ids):
@@ -247,18 +375,8 @@ class VisualOdometry:
                 length = float(np.linalg.norm(T_ab[:3, 3]))
                 sig_t = max(sig_rel * length, floor)
                 self.graph.add_between(ids[a], ids[b], T_ab, np.array([sig_rot] * 3 + [sig_t] * 3))
-        self.graph.update()
-        # Only this window's poses are refreshed (O(N), not O(graph)); finish() reads the whole graph.
-        for i in ids:
-            self.estimate[i] = self.graph.pose(i)
-        graph_s = time.perf_counter() - t0
-        self.timings["graph"] += graph_s
-        est.timings = {**est.timings, "frontend": frontend_s, "graph": graph_s}
-        self.windows += 1
-        est.frame_indices = ids
-        est.T_win_from_cam = T_win
-        if self.on_window is not None:
-            self.on_window(self, est)
+        if steps.mean() > 0:
+            self._typical_step = float(steps.mean())
 
     def _window_scale(self, T_win: np.ndarray, ids: list[int], overlap: list[int]) -> float:
         """Least-squares scale s of the window: s·t_win ≈ t_est for relative translations on the overlap."""
@@ -344,6 +462,23 @@ def interpolate_pose(
     R_ab = T_a[:3, :3].T @ T_b[:3, :3]
     R = T_a[:3, :3] @ so3_exp(w * so3_log(R_ab))
     return se3_from_Rt(R, (1 - w) * T_a[:3, 3] + w * T_b[:3, 3])
+
+
+MIN_IMAGE_SIDE = 16  # px: below this no front-end finds features to match
+BLANK_STD = 2.0  # grey levels (0…255) of the thumbnail: less is a blank image (lens cap, black frame)
+SAME_IMAGE_DIFF = 0.5  # mean absolute grey difference of two thumbnails below which they are the same picture
+
+
+def _thumbnail(image: np.ndarray) -> np.ndarray:
+    """A 64-px-wide float grey thumbnail ``(h, 64)``: enough to tell blank and repeated frames apart cheaply."""
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (64, max(1, round(64 * h / w))), interpolation=cv2.INTER_AREA)
+    gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) if small.ndim == 3 else small
+    return gray.astype(np.float32)
+
+
+def _same_image(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and float(np.abs(a - b).mean()) < SAME_IMAGE_DIFF
 
 
 def _small_gray(image: np.ndarray, width: int = 320) -> np.ndarray:

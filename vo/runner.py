@@ -2,9 +2,13 @@
 
 ``run_sequence(reader, estimator, out_dir, ...)`` writes into ``out_dir``:
 
-* ``trajectory.tum`` (the sequence's timestamps) and ``trajectory.kitti`` (one line per input frame), appended as
-  poses leave the sliding window — an interrupted run keeps them — then rewritten with the final optimisation;
-* ``summary.json``: frames, windows, time per stage, frames/s, and ATE / RPE when ground truth exists.
+* ``trajectory.tum`` (the sequence's timestamps) and ``trajectory.kitti`` (one line per input frame), the final
+  optimisation, each moved into place atomically when the run succeeds;
+* ``summary.json``: frames, windows, window qualities, warnings, time per stage, frames/s, and ATE / RPE when
+  ground truth exists (also moved into place).
+
+While the run goes, poses are appended to ``trajectory.partial.{tum,kitti}`` as they leave the sliding window, so
+an interrupted or failed run keeps them — and an earlier run's files in ``out_dir`` stay as they were.
 """
 
 from __future__ import annotations
@@ -18,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from vo.errors import InputError
+from vo.errors import DegenerateGeometryError, InputError, OutputError
 from vo.frames import Frame
 from vo.geometry import geodesic_angle_deg, umeyama_alignment
 from vo.metrics import Alignment, TrajectoryComparison, compare_trajectories
 from vo.odometry import OdometryConfig, Trajectory, VisualOdometry, WindowEstimate, WindowEstimator
 from vo.rays import transform_rays
 from vo.readers import SequenceReader
-from vo.trajio import TrajectoryWriter
+from vo.trajio import TrajectoryWriter, atomic_write_text, write_kitti, write_tum
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +144,33 @@ def _aligned_ground_truth(traj: Trajectory, ground_truth: dict[int, np.ndarray])
     return out
 
 
+PARTIAL_STEM = "trajectory.partial"
+
+
+def partial_path(path: Path) -> Path:
+    """Where a run writes ``path`` until it succeeds: ``name.partial.ext`` beside it."""
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def publish(partial: Path, final: Path) -> None:
+    """Move a finished output into place (atomic on one file system)."""
+    try:
+        partial.replace(final)
+    except OSError as e:
+        raise OutputError(f"{final}: cannot move the finished file into place ({e.strerror or e})") from None
+
+
+def _keep_partial(writer: TrajectoryWriter) -> None:
+    """After a failure: say where this run's poses are, or remove the empty partial files."""
+    writer.close()
+    if writer.count:
+        log.warning("this run's %d poses so far: %s, %s (earlier results in %s untouched)", writer.count,
+                    writer.tum_path, writer.kitti_path, writer.out_dir)
+    else:
+        for p in (writer.tum_path, writer.kitti_path):
+            p.unlink(missing_ok=True)
+
+
 def run_sequence(
     reader: SequenceReader,
     estimator: WindowEstimator,
@@ -152,11 +183,11 @@ def run_sequence(
 ) -> RunResult:
     """Run VO over ``reader`` with ``estimator``; outputs in ``out_dir`` (see the module docstring)."""
     out_dir = Path(out_dir)
-    writer = TrajectoryWriter(out_dir)
-    hooks = _RunHooks(reader, writer, recorder, mcap)
+    hooks = _RunHooks(reader, None, recorder, mcap)
     odo = VisualOdometry(estimator, config, on_window=hooks)
     if len(reader) < odo.N:
         raise InputError(f"the sequence has {len(reader)} frames, fewer than the window of {odo.N}", reader.source)
+    writer = hooks.writer = TrajectoryWriter(out_dir, stem=PARTIAL_STEM)
     if recorder is not None and recorder.enabled:
         recorder.log_static_setup(reader.intrinsics)
     t_start = time.perf_counter()
@@ -176,13 +207,19 @@ def run_sequence(
                 progress.update(1)
         traj = odo.finish()
         t0 = time.perf_counter()
-        writer.rewrite(traj.timestamps, traj.T_world_from_cam)
         if mcap is not None:  # MCAP is append-only: the tail of the window gets its final poses
             for k in range(mcap.count, len(traj.frame_indices)):
                 mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
         hooks.output_s += time.perf_counter() - t0
-    finally:
-        writer.close()
+    except InputError as e:
+        _keep_partial(writer)
+        if e.path is None:  # the odometry's complaints are about the sequence: name it
+            raise InputError(e.reason, reader.source) from None
+        raise
+    except BaseException:
+        _keep_partial(writer)
+        raise
+    writer.close()
     if recorder is not None and recorder.enabled:
         t0 = time.perf_counter()
         _record_final(recorder, traj, odo, reader.ground_truth)
@@ -198,7 +235,7 @@ def run_sequence(
         try:
             comparison = compare_trajectories(traj.timestamps, traj.T_world_from_cam, t_gt, T_gt, alignment,
                                               max_diff=1e-6)
-        except InputError as e:
+        except (InputError, DegenerateGeometryError) as e:
             log.warning("no comparison with ground truth: %s", e)
     n = len(traj.frame_indices)
     summary: dict[str, Any] = {
@@ -220,9 +257,17 @@ def run_sequence(
             "record": hooks.record_s,
         },
         "frames_per_s": n / total_s if total_s > 0 else None,
+        "window_quality": dict(odo.window_quality),
+        "windows_rejected": odo.window_quality["held"],
+        "degenerate_frames": dict(odo.degenerate_frames),
         "warnings": odo.warnings + list(getattr(estimator, "warnings", [])),
     }
     if comparison is not None:
         summary["metrics"] = comparison.to_dict()
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    # Final files last, each by an atomic rename: until here an earlier run's files are untouched.
+    write_tum(out_dir / "trajectory.tum", traj.timestamps, traj.T_world_from_cam)
+    write_kitti(out_dir / "trajectory.kitti", traj.T_world_from_cam)
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
+    for p in (writer.tum_path, writer.kitti_path):
+        p.unlink(missing_ok=True)
     return RunResult(traj, comparison, summary, out_dir, odo.graph.edges())

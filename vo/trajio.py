@@ -12,14 +12,14 @@ from typing import IO
 
 import numpy as np
 
-from vo.errors import InputError, OutputError
+from vo.errors import InputError, OutputError, missing_reason
 from vo.geometry import check_pose, quat_xyzw_from_rotmat, rotmat_from_quat_xyzw, se3_from_Rt
 
 
 def read_rows(path: Path, sep: str | None = None) -> list[tuple[int, list[str]]]:
     """Non-empty, non-comment (``#``) lines of a text file as ``(line number, fields)``; ``sep`` as ``str.split``."""
     if not path.is_file():
-        raise InputError("file not found", path)
+        raise InputError(missing_reason(path, "file not found"), path)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
@@ -101,7 +101,7 @@ def format_kitti_line(T_world_from_cam: np.ndarray) -> str:
     return " ".join(f"{v:.9e}" for v in np.asarray(T_world_from_cam[:3, :4]).reshape(-1))
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "w") as f:
@@ -121,7 +121,7 @@ def write_tum(path: str | Path, timestamps: np.ndarray, T_world_from_cam: np.nda
     if len(timestamps) != len(T):
         raise ValueError(f"timestamps ({len(timestamps)}) and poses ({len(T)}) differ in length")
     path = Path(path)
-    _atomic_write(path, "".join(format_tum_line(float(ts), Ti) + "\n" for ts, Ti in zip(timestamps, T, strict=True)))
+    atomic_write_text(path, "".join(format_tum_line(float(ts), Ti) + "\n" for ts, Ti in zip(timestamps, T, strict=True)))
     return path
 
 
@@ -130,7 +130,7 @@ def write_kitti(path: str | Path, T_world_from_cam: np.ndarray) -> Path:
     T = np.asarray(T_world_from_cam, dtype=np.float64)
     check_pose(T, "T_world_from_cam")
     path = Path(path)
-    _atomic_write(path, "".join(format_kitti_line(Ti) + "\n" for Ti in T))
+    atomic_write_text(path, "".join(format_kitti_line(Ti) + "\n" for Ti in T))
     return path
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from vo.errors import InputError
+from vo.errors import InputError, missing_reason
 from vo.readers.base import (
     IMAGE_SUFFIXES,
     OpenOptions,
@@ -73,7 +73,7 @@ def detect_format(path: str | Path) -> SequenceFormat:
             return SequenceFormat.NERF
         raise InputError("unknown sequence format (expected .mcap, a video file or transforms.json)", path)
     if not path.is_dir():
-        raise InputError("no such file or folder", path)
+        raise InputError(missing_reason(path), path)
     if (path / "transforms.json").is_file():
         return SequenceFormat.NERF
     if (path / "mav0").is_dir() or (path.name == "mav0" and (path / "cam0").is_dir()):
@@ -115,7 +115,7 @@ def open_sequence(
     """
     path = Path(path)
     if not path.exists():
-        raise InputError("no such file or folder", path)
+        raise InputError(missing_reason(path), path)
     if format is None:
         fmt = detect_format(path)
     else:
