@@ -12,10 +12,13 @@ REPO_RECORDINGS = Path("recordings")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequence", type=Path, help="sequence folder or file (TUM, KITTI, EuRoC, images, video, "
-                                               "transforms.json, New Tsukuba, MCAP)")
+                                               "transforms.json, NeRF-synthetic, New Tsukuba, MCAP, 7-Scenes, "
+                                               "COLMAP)")
     src = p.add_argument_group("input")
-    src.add_argument("--format", default=None, help="override format detection "
-                                                    "(tum, kitti, euroc, folder, video, nerf, tsukuba, mcap)")
+    src.add_argument("--format", default=None, help="override format detection (tum, kitti, euroc, folder, "
+                                                    "video, nerf, tsukuba, mcap, 7scenes, colmap)")
+    src.add_argument("--split", choices=["train", "val", "test", "all"], default=None,
+                     help="split of a NeRF-synthetic folder (default train)")
     src.add_argument("--intrinsics", type=Path, default=None, help="intrinsics yaml/json (fx fy cx cy [distortion])")
     src.add_argument("--topic", default=None, help="MCAP image topic")
     src.add_argument("--start", type=int, default=0, help="first frame")
@@ -112,7 +115,8 @@ def main(args: argparse.Namespace) -> int:
     from vo.runner import run_sequence
 
     reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
-                           start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort)
+                           start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort,
+                           split=args.split)
     estimator, model_name = build_estimator(args)
     out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
     check_writable_dir(out_dir)  # fail before the run, not after it

@@ -13,7 +13,11 @@ video     a video file (OpenCV) + an intrinsics yaml/json beside it
 nerf      NeRF / instant-ngp ``transforms.json`` (OpenGL camera poses, converted to OpenCV)
 tsukuba   the New Tsukuba layout: ``images/`` + ``cam_traj_truth.txt``
 mcap      MCAP: foxglove (protobuf / JSON) and ROS 2 images, with CameraCalibration / CameraInfo
+7scenes   Microsoft 7-Scenes sequence: ``frame-XXXXXX.color.png|jpg`` + ``frame-XXXXXX.pose.txt``
+colmap    a COLMAP model (``sparse/0`` or ``sparse/``, text or binary) + ``images/``; its poses are ground truth
 ========  ==========================================================================================
+
+A NeRF-synthetic folder (``transforms_{train,val,test}.json``) is the ``nerf`` format with a ``split``.
 """
 
 from __future__ import annotations
@@ -21,9 +25,10 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from vo.errors import InputError
+from vo.errors import ConfigError, InputError
 from vo.readers.base import (
     IMAGE_SUFFIXES,
+    NerfSplit,
     OpenOptions,
     SequenceFormat,
     SequenceReader,
@@ -44,10 +49,13 @@ _MODULES = {
     SequenceFormat.NERF: "vo.readers.nerf",
     SequenceFormat.TSUKUBA: "vo.readers.tsukuba",
     SequenceFormat.MCAP: "vo.readers.mcap_file",
+    SequenceFormat.SEVEN_SCENES: "vo.readers.sevenscenes",
+    SequenceFormat.COLMAP: "vo.readers.colmap",
 }
 
 __all__ = [
     "IMAGE_SUFFIXES",
+    "NerfSplit",
     "VIDEO_SUFFIXES",
     "OpenOptions",
     "SequenceFormat",
@@ -76,6 +84,16 @@ def detect_format(path: str | Path) -> SequenceFormat:
         raise InputError("no such file or folder", path)
     if (path / "transforms.json").is_file():
         return SequenceFormat.NERF
+    from vo.readers.colmap import find_model
+    from vo.readers.nerf import split_files
+    from vo.readers.sevenscenes import is_sevenscenes
+
+    if split_files(path):
+        return SequenceFormat.NERF
+    if find_model(path) is not None:
+        return SequenceFormat.COLMAP
+    if is_sevenscenes(path):
+        return SequenceFormat.SEVEN_SCENES
     if (path / "mav0").is_dir() or (path.name == "mav0" and (path / "cam0").is_dir()):
         return SequenceFormat.EUROC
     if (path / "rgb.txt").is_file():
@@ -88,7 +106,7 @@ def detect_format(path: str | Path) -> SequenceFormat:
         return SequenceFormat.FOLDER
     raise InputError(
         "unknown sequence format: no images and no known layout (rgb.txt, calib.txt, mav0/, transforms.json, "
-        "cam_traj_truth.txt)",
+        "transforms_train.json, cam_traj_truth.txt, sparse/, frame-000000.color.png)",
         path,
     )
 
@@ -104,6 +122,8 @@ def open_sequence(
     stride: int = 1,
     undistort: bool = True,
     max_time_diff: float = 0.02,
+    split: NerfSplit | str | None = None,
+    fov_deg: float | None = None,
 ) -> SequenceReader:
     """Open a sequence for reading.
 
@@ -111,7 +131,9 @@ def open_sequence(
     distortion) that overrides the format's calibration. ``topic`` picks the MCAP image topic (EuRoC: the camera
     folder, default ``cam0``). ``start:end:stride`` selects an excerpt (source indices are kept). With
     ``undistort`` the frames are undistorted with the calibration's distortion and carry the same K without it.
-    ``max_time_diff`` (s) bounds the timestamp gap when associating ground truth.
+    ``max_time_diff`` (s) bounds the timestamp gap when associating ground truth. ``split`` picks the split of
+    a NeRF-synthetic folder (train by default). ``fov_deg`` (horizontal field of view) gives intrinsics to an
+    image folder or video that has no intrinsics file.
     """
     path = Path(path)
     if not path.exists():
@@ -124,6 +146,12 @@ def open_sequence(
         except ValueError:
             choices = ", ".join(f.value for f in SequenceFormat)
             raise InputError(f"unknown format {format!r} (choose from {choices})", path) from None
+    if split is not None:
+        try:
+            split = NerfSplit(split)
+        except ValueError:
+            choices = ", ".join(s.value for s in NerfSplit)
+            raise ConfigError(f"unknown split {split!r} (choose from {choices})") from None
     options = OpenOptions(
         intrinsics=None if intrinsics is None else Path(intrinsics),
         topic=topic,
@@ -132,5 +160,7 @@ def open_sequence(
         stride=stride,
         undistort=undistort,
         max_time_diff=float(max_time_diff),
+        split=split,
+        fov_deg=None if fov_deg is None else float(fov_deg),
     )
     return importlib.import_module(_MODULES[fmt]).open_reader(path, options)

@@ -43,6 +43,17 @@ class SequenceFormat(StrEnum):
     NERF = "nerf"
     TSUKUBA = "tsukuba"
     MCAP = "mcap"
+    SEVEN_SCENES = "7scenes"
+    COLMAP = "colmap"
+
+
+class NerfSplit(StrEnum):
+    """Which split of a NeRF-synthetic folder (``transforms_{train,val,test}.json``) to read."""
+
+    TRAIN = "train"
+    VAL = "val"
+    TEST = "test"
+    ALL = "all"  # train, then val, then test
 
 
 @dataclass(frozen=True)
@@ -60,6 +71,8 @@ class OpenOptions:
     stride: int = 1
     undistort: bool = True
     max_time_diff: float = 0.02
+    split: NerfSplit | None = None  # NeRF-synthetic folders only; None: train
+    fov_deg: float | None = None  # horizontal field of view for inputs without intrinsics (folders, videos)
 
     def __post_init__(self):
         if not (isinstance(self.start, numbers.Integral) and self.start >= 0):
@@ -70,6 +83,8 @@ class OpenOptions:
             raise ConfigError(f"stride must be an integer >= 1, got {self.stride!r}")
         if not (math.isfinite(self.max_time_diff) and self.max_time_diff > 0):
             raise ConfigError(f"max_time_diff must be a positive number of seconds, got {self.max_time_diff!r}")
+        if self.fov_deg is not None and not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 180):
+            raise ConfigError(f"--fov must be a horizontal field of view in degrees in (0, 180), got {self.fov_deg!r}")
 
 
 # --------------------------------------------------------------------------------------------- the reader
@@ -166,8 +181,9 @@ class SequenceReader(ABC):
 class ImageFilesReader(SequenceReader):
     """A reader whose frames are image files (TUM, KITTI, EuRoC, folders, NeRF, Tsukuba)."""
 
-    def __init__(self, *, image_paths: list[Path], **kwargs):
+    def __init__(self, *, image_paths: list[Path], background: tuple[int, int, int] | None = None, **kwargs):
         self.image_paths = list(image_paths)
+        self.background = background  # RGB that images with alpha are composited on (None: alpha dropped)
         super().__init__(**kwargs)
         if len(self.image_paths) != self.num_source_frames:
             raise ValueError("image_paths and timestamps differ in length")
@@ -175,7 +191,7 @@ class ImageFilesReader(SequenceReader):
     def _iter_images(self, indices: np.ndarray) -> Iterator[tuple[np.ndarray, str | None]]:
         for i in indices.tolist():
             path = self.image_paths[i]
-            yield read_image(path), str(path)
+            yield read_image(path, self.background), str(path)
 
 
 def select_indices(n: int, options: OpenOptions, source: Path) -> np.ndarray:
@@ -211,26 +227,46 @@ def _truncated(data: bytes) -> bool:
     return False
 
 
-def decode_image(data: bytes | bytearray | memoryview | np.ndarray, where: str | Path) -> np.ndarray:
-    """Decode an encoded image (PNG, JPEG, ...) to ``(H, W, 3)`` uint8 RGB; grey is expanded, EXIF ignored."""
+def decode_image(data: bytes | bytearray | memoryview | np.ndarray, where: str | Path,
+                 background: tuple[int, int, int] | None = None) -> np.ndarray:
+    """Decode an encoded image (PNG, JPEG, ...) to ``(H, W, 3)`` uint8 RGB; grey is expanded, EXIF ignored.
+
+    With ``background`` (RGB), an image with an alpha channel is composited on it (``rgb·a + bg·(1 − a)``);
+    without, the alpha channel is dropped.
+    """
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1)
     if buf.size == 0:
         raise InputError("empty image data", where)
     if _truncated(data if isinstance(data, bytes) else buf.tobytes()):
         raise InputError("truncated image (the file ends before its end marker)", where)
+    if background is not None:
+        image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            raise InputError("cannot decode image", where)
+        if image.ndim == 3 and image.shape[2] == 4:
+            return composite_on(image, background)
     image = cv2.imdecode(buf, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise InputError("cannot decode image", where)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def read_image(path: Path) -> np.ndarray:
+def composite_on(bgra: np.ndarray, background: tuple[int, int, int]) -> np.ndarray:
+    """``(H, W, 4)`` BGRA (uint8 or uint16, as OpenCV decodes) over an RGB background → ``(H, W, 3)`` uint8 RGB."""
+    scale = 65535.0 if bgra.dtype == np.uint16 else 255.0
+    x = bgra.astype(np.float64) / scale
+    alpha = x[..., 3:4]
+    rgb = x[..., 2::-1] * alpha + np.asarray(background, dtype=np.float64) / 255.0 * (1.0 - alpha)
+    return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+
+
+def read_image(path: Path, background: tuple[int, int, int] | None = None) -> np.ndarray:
     """Read and decode one image file (see :func:`decode_image`)."""
     try:
         data = path.read_bytes()
     except OSError as e:
         raise InputError(f"cannot read image ({e.strerror or e.__class__.__name__})", path) from None
-    return decode_image(data, path)
+    return decode_image(data, path, background)
 
 
 def image_size(path: Path) -> tuple[int, int]:

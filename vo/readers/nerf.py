@@ -5,6 +5,12 @@ Shared intrinsics ``fl_x fl_y cx cy w h`` (or ``camera_angle_x``/``_y``), OpenCV
 with OpenGL camera axes, converted here to OpenCV axes. transforms.json measures pixels from the image's corner
 (COLMAP's convention: the first pixel's centre is at 0.5), so ``cx − 0.5``, ``cy − 0.5`` are OpenCV's principal
 point. Frames come in file order; there are no timestamps, a frame's timestamp is its index.
+
+A NeRF-synthetic folder (Blender scenes: ``transforms_train.json``, ``transforms_val.json``,
+``transforms_test.json`` side by side, ``file_path`` without extension, RGBA images) is read one split at a
+time (``split``: train by default, or val, test, or all = train then val then test). Images with an alpha
+channel are composited on white (:data:`BACKGROUND_RGB`), the background NeRF-synthetic is trained and scored
+on.
 """
 
 from __future__ import annotations
@@ -18,9 +24,11 @@ import numpy as np
 from vo.conventions import opencv_from_opengl_pose
 from vo.errors import InputError
 from vo.frames import CameraIntrinsics
+from vo.errors import ConfigError
 from vo.readers.base import (
     IMAGE_SUFFIXES,
     ImageFilesReader,
+    NerfSplit,
     OpenOptions,
     SequenceFormat,
     check_intrinsics,
@@ -28,6 +36,8 @@ from vo.readers.base import (
     resolve_intrinsics,
 )
 
+BACKGROUND_RGB = (255, 255, 255)
+SPLITS = (NerfSplit.TRAIN, NerfSplit.VAL, NerfSplit.TEST)
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "k1", "k2", "k3",
                   "p1", "p2")
 
@@ -78,8 +88,29 @@ def _intrinsics(d: dict, size: tuple[int, int], path: Path) -> CameraIntrinsics:
     return K
 
 
-def open_reader(path: Path, options: OpenOptions) -> ImageFilesReader:
-    json_path = path / "transforms.json" if path.is_dir() else path
+def split_files(folder: Path) -> dict[NerfSplit, Path]:
+    """The ``transforms_<split>.json`` files of a NeRF-synthetic folder (empty when it has none)."""
+    return {sp: folder / f"transforms_{sp.value}.json" for sp in SPLITS
+            if (folder / f"transforms_{sp.value}.json").is_file()}
+
+
+def _json_files(path: Path, options: OpenOptions) -> list[Path]:
+    if path.is_file() or (path / "transforms.json").is_file():
+        if options.split is not None:
+            raise ConfigError(f"--split needs a folder with transforms_{{train,val,test}}.json, not {path}")
+        return [path if path.is_file() else path / "transforms.json"]
+    splits = split_files(path)
+    if not splits:
+        raise InputError("no transforms.json and no transforms_{train,val,test}.json", path)
+    split = NerfSplit(options.split or NerfSplit.TRAIN)
+    if split is NerfSplit.ALL:
+        return list(splits.values())
+    if split not in splits:
+        raise InputError(f"no transforms_{split.value}.json (has {', '.join(s.value for s in splits)})", path)
+    return [splits[split]]
+
+
+def _load(json_path: Path) -> tuple[dict, list]:
     if not json_path.is_file():
         raise InputError("file not found", json_path)
     try:
@@ -89,7 +120,10 @@ def open_reader(path: Path, options: OpenOptions) -> ImageFilesReader:
     frames = d.get("frames") if isinstance(d, dict) else None
     if not isinstance(frames, list) or not frames:
         raise InputError("no 'frames' list", json_path)
+    return d, frames
 
+
+def _frames(json_path: Path, frames: list) -> tuple[list[Path], list[np.ndarray]]:
     images, poses = [], []
     for k, frame in enumerate(frames):
         if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
@@ -116,23 +150,45 @@ def open_reader(path: Path, options: OpenOptions) -> ImageFilesReader:
             first = {key: frames[0].get(key) for key in own}
             if own != first:
                 raise InputError(f"frame {k}: per-frame intrinsics differ from frame 0 (one camera only)", json_path)
+    return images, poses
 
+
+def open_reader(path: Path, options: OpenOptions) -> ImageFilesReader:
+    images: list[Path] = []
+    poses: list[np.ndarray] = []
+    shared: dict | None = None
+    json_paths = _json_files(path, options)
+    for json_path in json_paths:
+        d, frames = _load(json_path)
+        own = {key: v for key, v in d.items() if key in INTRINSIC_KEYS}
+        own.update({key: v for key, v in frames[0].items() if key in INTRINSIC_KEYS})
+        if shared is None:
+            shared = own
+        elif own != shared:
+            raise InputError(f"intrinsics differ from {json_paths[0].name}'s (one camera only)", json_path)
+        split_images, split_poses = _frames(json_path, frames)
+        images += split_images
+        poses += split_poses
+
+    json_path = json_paths[0]
     size = image_size(images[0])
     resolved = resolve_intrinsics(options, size)  # only an explicit file overrides transforms.json
-    if resolved is not None:
-        intrinsics = resolved[0]
-    else:
-        shared = {key: v for key, v in d.items() if key in INTRINSIC_KEYS}
-        shared.update({key: v for key, v in frames[0].items() if key in INTRINSIC_KEYS})
-        intrinsics = _intrinsics(shared, size, json_path)
+    intrinsics = resolved[0] if resolved is not None else _intrinsics(shared, size, json_path)
+    source = json_path if len(json_paths) == 1 else json_path.parent
+    name = json_path.parent.resolve().name
+    if len(json_paths) > 1:
+        name += "-all"
+    elif json_path.name != "transforms.json":
+        name += "-" + json_path.stem.removeprefix("transforms_")
 
     return ImageFilesReader(
-        name=json_path.parent.resolve().name,
+        name=name,
         fmt=SequenceFormat.NERF,
-        source=json_path,
+        source=source,
         intrinsics=intrinsics,
         timestamps=np.arange(len(images), dtype=np.float64),
         ground_truth=dict(enumerate(poses)),
         options=options,
         image_paths=images,
+        background=BACKGROUND_RGB,
     )
