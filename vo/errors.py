@@ -19,7 +19,9 @@ class VOError(Exception):
     exit_code = 2
 
     def __str__(self) -> str:
-        return _NUMPY_SCALAR_REPR.sub(r"\1", super().__str__())
+        # One line whatever the input held (a file name or key with a newline in it).
+        text = super().__str__().replace("\r", "\\r").replace("\n", "\\n")
+        return _NUMPY_SCALAR_REPR.sub(r"\1", text)
 
 
 class InputError(VOError, ValueError):

@@ -184,6 +184,9 @@ def rotmat_from_quat_wxyz(quat_wxyz: Array) -> Array:
     n = quat_wxyz.norm(dim=-1, keepdim=True)
     if n.numel() and float(n.amin()) < 1e-12:
         raise ValueError("quat_wxyz has zero length")
+    if n.numel() and not bool(torch.isfinite(n).all()):  # |q|² overflowed: scale by the largest entry first
+        q = quat_wxyz / quat_wxyz.abs().amax(dim=-1, keepdim=True)
+        return rotmat_from_unit_quat_wxyz(q / q.norm(dim=-1, keepdim=True))
     return rotmat_from_unit_quat_wxyz(quat_wxyz / n)
 
 

@@ -63,7 +63,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     norms = np.linalg.norm(data[:, 4:8], axis=1)
     if (norms < 1e-9).any():
         raise InputError(f"line {rows[int(np.argmax(norms < 1e-9))][0]}: zero-length quaternion", path)
-    R = rotmat_from_quat_xyzw(data[:, 4:8] / norms[:, None])
+    R = rotmat_from_quat_xyzw(data[:, 4:8])  # normalises (also quaternions whose squared norm overflows)
     return data[:, 0].copy(), se3_from_Rt(R, data[:, 1:4])
 
 

@@ -205,6 +205,14 @@ def select_indices(n: int, options: OpenOptions, source: Path) -> np.ndarray:
 # --------------------------------------------------------------------------------------------- images
 
 
+def is_file(path: Path) -> bool:
+    """``path.is_file()`` that is False, not an error, for names the OS rejects (too long, NUL bytes)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def natural_key(name: str) -> list:
     """Sort key that orders embedded numbers by value: frame2 < frame10."""
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]

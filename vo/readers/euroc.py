@@ -23,6 +23,7 @@ from vo.readers.base import (
     associate_nearest,
     check_timestamps,
     image_size,
+    is_file,
     read_rows,
     require_coverage,
     resolve_intrinsics,
@@ -34,9 +35,12 @@ GROUND_TRUTH = "state_groundtruth_estimate0/data.csv"
 
 def _ns(text: str, path: Path, lineno: int) -> int:
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise InputError(f"line {lineno}: {text!r} is not an integer nanosecond timestamp", path) from None
+    if not 0 <= value < 2**63:
+        raise InputError(f"line {lineno}: timestamp {text} ns is out of range", path)
+    return value
 
 
 def read_camera_csv(path: Path) -> tuple[np.ndarray, list[Path]]:
@@ -47,7 +51,7 @@ def read_camera_csv(path: Path) -> tuple[np.ndarray, list[Path]]:
             raise InputError(f"line {lineno}: expected 'timestamp,filename', got {len(fields)} fields", path)
         stamps.append(_ns(fields[0], path, lineno))
         image = path.parent / "data" / fields[1]
-        if not image.is_file():
+        if not is_file(image):
             raise InputError(f"line {lineno}: image data/{fields[1]} not found", path)
         images.append(image)
     if not images:
@@ -87,7 +91,10 @@ def read_sensor_yaml(path: Path) -> tuple[CameraIntrinsics, np.ndarray]:
     except (KeyError, TypeError, ValueError):
         raise InputError("needs 'intrinsics: [fu, fv, cu, cv]' and 'resolution: [width, height]'", path) from None
     dist_model = d.get("distortion_model", "radial-tangential")
-    coeffs = tuple(float(c) for c in d.get("distortion_coefficients") or ())
+    try:
+        coeffs = tuple(float(c) for c in d.get("distortion_coefficients") or ())
+    except (TypeError, ValueError):
+        raise InputError("'distortion_coefficients' must be a list of numbers", path) from None
     if coeffs and dist_model not in ("radial-tangential", "radtan", "plumb_bob"):
         raise InputError(f"unsupported distortion_model {dist_model!r} (only radial-tangential)", path)
     if "T_BS" not in d:

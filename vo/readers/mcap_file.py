@@ -42,6 +42,12 @@ from vo.readers.base import (
     load_intrinsics_file,
 )
 
+try:
+    from zstandard import ZstdError
+except ImportError:  # zstd-compressed chunks then fail with McapError
+    class ZstdError(Exception):
+        pass
+
 log = logging.getLogger(__name__)
 
 COMPRESSED, RAW = "compressed", "raw"
@@ -91,7 +97,9 @@ def _decoder_factories() -> list[McapDecoderFactory]:
     return [Ros2DecoderFactory(), ProtobufDecoderFactory(), JsonDecoderFactory()]
 
 
-READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, OSError, RuntimeError)
+# What the mcap library and its decompressors raise on damaged bytes (a corrupt length can ask for any size).
+READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, OSError, RuntimeError,
+               MemoryError, OverflowError, TypeError, ZstdError)
 
 
 @contextmanager
@@ -282,16 +290,27 @@ class McapImageReader(SequenceReader):
 
 def image_from_message(msg: Any, schema_name: str, topic: str, k: int, path: Path) -> np.ndarray:
     """Decode one image message to ``(H, W, 3)`` uint8 RGB."""
-    if IMAGE_TYPES[schema_name] == COMPRESSED:
-        try:
-            return decode_image(_bytes(msg), path)
-        except InputError as e:
-            raise InputError(f"topic {topic} message {k}: {e.reason}", path) from None
+    with _message_errors(topic, k, path):
+        if IMAGE_TYPES[schema_name] == COMPRESSED:
+            try:
+                return decode_image(_bytes(msg), path)
+            except InputError as e:
+                raise InputError(f"topic {topic} message {k}: {e.reason}", path) from None
+        return raw_to_rgb(int(_get(msg, "width") or 0), int(_get(msg, "height") or 0),
+                          str(_get(msg, "encoding") or ""), int(_get(msg, "step") or 0), _bytes(msg),
+                          bool(_get(msg, "is_bigendian") or False))
+
+
+@contextmanager
+def _message_errors(topic: str, k: int, path: Path):
+    """A message whose fields have the wrong types or values (JSON messages can hold anything) → InputError."""
     try:
-        return raw_to_rgb(int(_get(msg, "width") or 0), int(_get(msg, "height") or 0), str(_get(msg, "encoding") or ""),
-                          int(_get(msg, "step") or 0), _bytes(msg), bool(_get(msg, "is_bigendian") or False))
-    except ValueError as e:
-        raise InputError(f"topic {topic} message {k}: {e}", path) from None
+        yield
+    except VOError:
+        raise
+    except (TypeError, ValueError, OverflowError, AttributeError, MemoryError) as e:
+        raise InputError(f"topic {topic} message {k}: malformed message ({e.__class__.__name__}: {e})",
+                         path) from None
 
 
 def _choose_calibration(topics: dict[str, str], image_topic: str, path: Path) -> str | None:
@@ -330,7 +349,11 @@ def open_reader(path: Path, options: OpenOptions) -> McapImageReader:
     stamps: list[int] = []
     size = None
     for schema, _, message, decoded in iter_messages(path, [topic]):
-        stamps.append(stamp_ns(decoded) or message.log_time)
+        with _message_errors(topic, len(stamps), path):
+            ns = stamp_ns(decoded) or message.log_time
+            if not 0 <= ns < 2**63:
+                raise ValueError(f"timestamp {ns} ns is out of range")
+            stamps.append(ns)
         if size is None:
             first = image_from_message(decoded, schema.name, topic, 0, path)
             size = (first.shape[1], first.shape[0])
@@ -347,7 +370,9 @@ def open_reader(path: Path, options: OpenOptions) -> McapImageReader:
         schema, _, _, decoded = next(iter_messages(path, [calibration_topic]), (None,) * 4)
         if decoded is None:
             raise InputError(f"calibration topic {calibration_topic} has no messages", path)
-        intrinsics = _calibration_intrinsics(decoded, schema.name, size, f"calibration topic {calibration_topic}", path)
+        with _message_errors(calibration_topic, 0, path):
+            intrinsics = _calibration_intrinsics(decoded, schema.name, size, f"calibration topic {calibration_topic}",
+                                                 path)
     else:
         intrinsics_path = intrinsics_path or find_intrinsics_file(path.parent)
         if intrinsics_path is None:

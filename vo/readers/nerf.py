@@ -22,9 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from vo.conventions import opencv_from_opengl_pose
-from vo.errors import InputError
+from vo.errors import ConfigError, InputError
 from vo.frames import CameraIntrinsics
-from vo.errors import ConfigError
 from vo.readers.base import (
     IMAGE_SUFFIXES,
     ImageFilesReader,
@@ -33,6 +32,7 @@ from vo.readers.base import (
     SequenceFormat,
     check_intrinsics,
     image_size,
+    is_file,
     resolve_intrinsics,
 )
 
@@ -44,20 +44,20 @@ INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camer
 
 def _resolve_image(folder: Path, file_path: str) -> Path | None:
     image = folder / file_path
-    if image.is_file():
+    if is_file(image):
         return image
-    if not image.suffix:  # Blender synthetic scenes omit the extension
+    if not image.suffix and image.name:  # Blender synthetic scenes omit the extension
         for suffix in IMAGE_SUFFIXES:
-            if image.with_suffix(suffix).is_file():
+            if is_file(image.with_suffix(suffix)):
                 return image.with_suffix(suffix)
     return None
 
 
 def _intrinsics(d: dict, size: tuple[int, int], path: Path) -> CameraIntrinsics:
     def num(key: str, default: float | None = None) -> float | None:
-        v = d.get(key, default)
-        if v is None:
-            return None
+        v = d.get(key)
+        if v is None:  # absent or null
+            return None if default is None else float(default)
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise InputError(f"'{key}' must be a number, got {v!r}", path)
         return float(v)
@@ -72,10 +72,14 @@ def _intrinsics(d: dict, size: tuple[int, int], path: Path) -> CameraIntrinsics:
         angle_x = num("camera_angle_x")
         if angle_x is None:
             raise InputError("needs fl_x or camera_angle_x", path)
+        if not 0 < angle_x < math.pi:
+            raise InputError(f"camera_angle_x must be in (0, π) radians, got {angle_x:g}", path)
         fx = 0.5 * width / math.tan(0.5 * angle_x)
     fy = num("fl_y")
     if fy is None:
         angle_y = num("camera_angle_y")
+        if angle_y is not None and not 0 < angle_y < math.pi:
+            raise InputError(f"camera_angle_y must be in (0, π) radians, got {angle_y:g}", path)
         fy = 0.5 * height / math.tan(0.5 * angle_y) if angle_y is not None else fx
     cx = num("cx", width / 2.0) - 0.5
     cy = num("cy", height / 2.0) - 0.5
@@ -160,13 +164,13 @@ def open_reader(path: Path, options: OpenOptions) -> ImageFilesReader:
     json_paths = _json_files(path, options)
     for json_path in json_paths:
         d, frames = _load(json_path)
+        split_images, split_poses = _frames(json_path, frames)  # checks every frame's fields first
         own = {key: v for key, v in d.items() if key in INTRINSIC_KEYS}
         own.update({key: v for key, v in frames[0].items() if key in INTRINSIC_KEYS})
         if shared is None:
             shared = own
         elif own != shared:
             raise InputError(f"intrinsics differ from {json_paths[0].name}'s (one camera only)", json_path)
-        split_images, split_poses = _frames(json_path, frames)
         images += split_images
         poses += split_poses
 

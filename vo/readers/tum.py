@@ -21,6 +21,7 @@ from vo.readers.base import (
     associate_nearest,
     check_timestamps,
     image_size,
+    is_file,
     parse_float,
     read_rows,
     require_coverage,
@@ -52,7 +53,7 @@ def read_rgb_list(path: Path) -> tuple[np.ndarray, list[Path]]:
             raise InputError(f"line {lineno}: expected 'timestamp filename', got {len(fields)} fields", path)
         timestamps.append(parse_float(fields[0], path, lineno))
         image = path.parent / fields[1]
-        if not image.is_file():
+        if not is_file(image):
             raise InputError(f"line {lineno}: image {fields[1]} not found", path)
         images.append(image)
     if not images:

@@ -1,0 +1,20 @@
+"""Every parser under property-based fuzzing: a generated file parses or raises the project's one-line
+``VOError`` — nothing else. A few hundred examples per parser here; ``benchmarks/fuzz.py`` runs ≥ 10 000."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.fuzz_targets import TARGET_NAMES, run_target
+
+EXAMPLES = 100
+
+
+@pytest.mark.parametrize("name", TARGET_NAMES)
+def test_parser_raises_only_its_own_errors(name):
+    counts = run_target(name, EXAMPLES, seed=0)
+    assert counts["examples"] == EXAMPLES
+    # The strategies reach both outcomes: valid files parse, damaged ones are rejected.
+    assert counts["errors"] > 0
+    if name not in ("checkpoint_header", "mcap_file", "checkpoint_bytes"):
+        assert counts["ok"] > 0
