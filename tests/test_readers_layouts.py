@@ -13,7 +13,7 @@ import pytest
 from test_readers import assert_names, look_at_opengl, random_poses, textured, write_rgb, write_yaml
 
 from vo.errors import ConfigError, InputError
-from vo.geometry import quat_wxyz_from_rotmat, se3_inverse, so3_exp
+from vo.geometry import quat_wxyz_from_rotmat, se3_inverse
 from vo.readers import SequenceFormat, detect_format, open_sequence
 
 REPO = Path(__file__).resolve().parents[1]

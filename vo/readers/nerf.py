@@ -22,9 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from vo.conventions import opencv_from_opengl_pose
-from vo.errors import InputError
+from vo.errors import ConfigError, InputError
 from vo.frames import CameraIntrinsics
-from vo.errors import ConfigError
 from vo.readers.base import (
     IMAGE_SUFFIXES,
     ImageFilesReader,
