@@ -1,4 +1,10 @@
-"""``vo compare EST GT``: score a trajectory file against ground truth (ATE, RPE), print a table, write JSON / PNG."""
+"""``vo compare EST GT``: score a trajectory file against ground truth (ATE, RPE), print a table, write JSON / PNG.
+
+With a pose graph (``graph.g2o``) as EST, every edge's relative-pose measurement is scored instead (rotation in
+degrees, translation in % of the edge length; :mod:`vo.graph_errors`) and the worst edges are listed. GT is then a
+sequence that ``vo run`` reads (its ground truth by frame index), a KITTI pose file (line k = frame k), or a TUM
+file matched by the timestamps of the ``frames.json`` beside the graph.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +17,10 @@ ALIGNMENTS = ("sim3", "se3", "scale", "none")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "est", type=Path, help="estimated trajectory (TUM or KITTI; detected by column count)"
+        "est", type=Path, help="estimated trajectory (TUM or KITTI; detected by column count), or graph.g2o"
     )
-    parser.add_argument("gt", type=Path, help="ground-truth trajectory (TUM or KITTI)")
+    parser.add_argument("gt", type=Path, help="ground-truth trajectory (TUM or KITTI), or, for a graph, also a "
+                                              "sequence")
     parser.add_argument(
         "--align", choices=ALIGNMENTS, default="sim3", help="alignment before scoring (default: sim3)"
     )
@@ -33,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--format-est", choices=FORMATS, help="format of EST (default: by column count)")
     parser.add_argument("--format-gt", choices=FORMATS, help="format of GT (default: by column count)")
+    parser.add_argument("--worst", type=int, default=10, help="graph: how many of the worst edges to list")
+    parser.add_argument("--sort", choices=("rotation", "translation"), default="rotation",
+                        help="graph: rank the worst edges by rotation or translation error")
 
 
 def _read(path: Path, fmt: str | None):
@@ -71,11 +81,79 @@ def _row(name: str, stats: dict) -> str:
     return f"{name:<12}" + "".join(f"{stats[k]:>10.5f}" for k in ("rmse", "mean", "median", "max"))
 
 
+def _ground_truth_by_frame(gt: Path, graph: Path, fmt: str | None, max_diff: float) -> dict:
+    """{frame index: T_world_from_cam} from a sequence, a KITTI file, or a TUM file + frames.json."""
+    from vo.errors import InputError
+    from vo.export.runinfo import read_run_frames
+    from vo.readers import VIDEO_SUFFIXES, open_sequence
+    from vo.readers.base import associate_nearest
+    from vo.trajio import read_rows
+
+    if gt.is_dir() or gt.suffix.lower() in (".mcap", ".json", *VIDEO_SUFFIXES):
+        return open_sequence(gt).ground_truth
+    t_gt, T_gt = _read(gt, fmt)
+    rows = read_rows(gt)
+    if fmt == "kitti" or (fmt is None and len(" ".join(rows[0][1]).replace(",", " ").split()) == 12):
+        return dict(enumerate(T_gt))
+    try:
+        frames = read_run_frames(graph.parent)
+    except InputError:
+        raise InputError(f"a TUM ground truth is matched by timestamps: it needs the frames.json that `vo run` "
+                         f"writes beside {graph.name}, or pass the sequence itself as GT", gt) from None
+    pairs = associate_nearest(frames.timestamps, t_gt, max_diff)
+    return {int(frames.frame_indices[i]): T_gt[j] for i, j in pairs}
+
+
+def compare_graph(args: argparse.Namespace) -> int:
+    import json
+
+    from vo.errors import ConfigError, OutputError
+    from vo.export.g2o import read_g2o
+    from vo.graph_errors import edge_errors, scale_to_estimate
+
+    if args.worst < 0:
+        raise ConfigError(f"--worst must be >= 0, got {args.worst}")
+    measurements, estimate = read_g2o(args.est)
+    gt = _ground_truth_by_frame(args.gt, args.est, args.format_gt, args.max_diff)
+    errors = edge_errors(measurements, gt, scale_to_estimate(estimate, gt))
+    print(format_edge_table(errors, args.worst, args.sort))
+    if args.json:
+        try:
+            args.json.write_text(json.dumps({"graph": str(args.est), "gt": str(args.gt), **errors.to_dict()},
+                                            indent=1) + "\n")
+        except OSError as e:
+            raise OutputError(f"{args.json}: cannot write ({e.strerror or e})") from None
+        print(f"wrote {args.json}")
+    return 0
+
+
+def format_edge_table(errors, worst: int, by: str) -> str:
+    """The terminal summary of :class:`vo.graph_errors.EdgeErrors`: statistics and the worst edges."""
+    s = errors.stats()
+    lines = [f"{len(errors.edges)} edges with ground truth at both ends ({errors.skipped} without), graph scale "
+             f"{errors.scale:.6g} per ground-truth unit",
+             f"{'':<18}{'mean':>10}{'median':>10}{'max':>10}"]
+    for name, key in (("rotation (deg)", "rotation_deg"), ("translation (%)", "translation_pct")):
+        lines.append(f"{name:<18}" + "".join(f"{s[key][k]:>10.4f}" if s[key][k] is not None else f"{'-':>10}"
+                                               for k in ("mean", "median", "max")))
+    if worst and len(errors.edges):
+        lines.append(f"worst {min(worst, len(errors.edges))} edges by {by}:")
+        lines.append(f"{'i':>8}{'j':>8}{'rot (deg)':>12}{'trans (%)':>12}{'length':>12}")
+        for k in errors.worst(worst, by):
+            i, j = errors.edges[k]
+            lines.append(f"{i:>8}{j:>8}{errors.rotation_deg[k]:>12.4f}{errors.translation_pct[k]:>12.3f}"
+                         f"{errors.length[k]:>12.5g}")
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
     import json
 
     from vo.errors import InputError, OutputError
     from vo.metrics import Alignment, DeltaUnit, compare_trajectories
+
+    if args.est.suffix.lower() == ".g2o":
+        return compare_graph(args)
 
     t_est, T_est = _read(args.est, args.format_est)
     t_gt, T_gt = _read(args.gt, args.format_gt)

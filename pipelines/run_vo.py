@@ -57,6 +57,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--no-record", action="store_true", help="no Rerun recording")
     out.add_argument("--mcap", type=Path, default=None, help="also export the poses as foxglove MCAP")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
+    out.add_argument("--export-colmap", type=Path, default=None, metavar="DIR",
+                     help="also write the poses as a COLMAP text model (DIR/sparse/0, DIR/images)")
+    out.add_argument("--export-nerfstudio", type=Path, default=None, metavar="FILE",
+                     help="also write the poses as a nerfstudio / instant-ngp transforms.json")
 
 
 def build_estimator(args: argparse.Namespace):
@@ -151,6 +155,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"recording: {rrd}  (open with: rerun {rrd})")
     if args.mcap:
         print(f"mcap: {args.mcap}")
+    from vo.export.poses import write_run_exports
+
+    for what, path in write_run_exports(result, reader, args.export_colmap, args.export_nerfstudio).items():
+        print(f"{what}: {path}")
     if result.comparison is not None:
         from vo.plots import plot_trajectory_comparison
 

@@ -201,6 +201,7 @@ class PoseGraph:
         self._keys_with_factors: set[int] = set()
         self._components = _Components()
         self._edges: list[tuple[int, int]] = []
+        self._measured: list[tuple[np.ndarray, np.ndarray]] = []  # per edge: T_i_from_j (4, 4), sigmas (6,)
         self._priors: list[int] = []
         self._latest: gtsam.Values | None = None  # result of the last batch solve (None: ask ISAM2)
         self._broken: str | None = None
@@ -308,6 +309,9 @@ class PoseGraph:
         self._push(cls(ki, kj, measured, noise))
         self._components.union(ki, kj)
         self._edges.append((int(i), int(j)))
+        sig = _sigmas(self.config.between_sigmas if sigmas is None else sigmas, self._dim,
+                      self.config.between_log_scale_sigma, "sigmas")
+        self._measured.append((T.copy(), sig[:6].copy()))
 
     def _push(self, factor) -> None:
         self._new_factors.add(factor)
@@ -319,6 +323,11 @@ class PoseGraph:
     def edges(self) -> list[tuple[int, int]]:
         """Frame pairs (i, j) of every between factor, in the order they were added."""
         return list(self._edges)
+
+    def measurements(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """Every between factor as ``(i, j, T_i_from_j (4, 4), sigmas (6,) [rot (rad), trans (m)])``, in the order
+        of :meth:`edges`; the rigid part of a Sim(3) measurement, the Gaussian sigmas under any robust kernel."""
+        return [(i, j, T.copy(), s.copy()) for (i, j), (T, s) in zip(self._edges, self._measured, strict=True)]
 
     def priors(self) -> list[int]:
         return list(self._priors)

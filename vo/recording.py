@@ -446,6 +446,31 @@ class Recorder:
                                                        show_labels=False))
 
     @_timed
+    def log_edge_errors(self, positions: Mapping[int, np.ndarray], edges: Sequence[tuple[int, int]],
+                        rotation_deg: np.ndarray, translation_pct: np.ndarray, severity: np.ndarray) -> None:
+        """Per-edge errors against ground truth: ``world/graph/edges`` coloured green (0) → yellow → red
+        (``severity`` (E,) in [0, 1], see :meth:`vo.graph_errors.EdgeErrors.severity`), and the time series
+        ``metrics/graph/rotation_deg`` and ``metrics/graph/translation_pct`` on the ``edge`` timeline (edge k
+        at k, in graph order). ``edges`` (E,) with ``rotation_deg``, ``translation_pct`` (E,)."""
+        P = {int(k): np.asarray(v, dtype=np.float64) for k, v in positions.items()}
+        sev = np.clip(np.nan_to_num(np.asarray(severity, dtype=np.float64)), 0.0, 1.0)
+        # Green → yellow over the first half, yellow → red over the second.
+        colors = np.stack([np.minimum(1.0, 2.0 * sev), np.minimum(1.0, 2.0 * (1.0 - sev)), np.zeros_like(sev)],
+                          axis=-1)
+        segments = np.array([[P[int(i)], P[int(j)]] for i, j in edges]).reshape(-1, 2, 3)
+        labels = [f"{int(i)}→{int(j)}: {r:.2f}°, {t:.1f} %" for (i, j), r, t in
+                  zip(edges, rotation_deg, translation_pct, strict=True)]
+        self._rec.log("world/graph/edges", rr.LineStrips3D(segments, colors=(255 * colors).astype(np.uint8),
+                                                           labels=labels, show_labels=False))
+        for k, (r, t) in enumerate(zip(rotation_deg, translation_pct, strict=True)):
+            self._rec.set_time("edge", sequence=k)
+            values = {"graph/rotation_deg": float(r)}
+            if np.isfinite(t):
+                values["graph/translation_pct"] = float(t)
+            self.log_scalars(values)
+        self._rec.reset_time()
+
+    @_timed
     def log_rays(self, T_world_from_cam: np.ndarray, rays: np.ndarray, grid_size: int,
                  subsample: int | None = None, length: float | None = None) -> None:
         """Predicted rays (N cameras, P = G·G patches each, (d, m) Plücker, row-major grid).

@@ -37,6 +37,7 @@ class RunResult:
     summary: dict[str, Any]
     out_dir: Path
     edges: list[tuple[int, int]] = field(default_factory=list)
+    graph: Any = None  # the final vo.posegraph.PoseGraph (measurements and solution, for graph.g2o)
 
 
 class _RunHooks:
@@ -114,6 +115,7 @@ def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict
     gt_aligned = _aligned_ground_truth(traj, ground_truth)
     if gt_aligned is None:
         return
+    _record_edge_errors(rec, odo, ground_truth)
     ok = ~np.isnan(gt_aligned[:, 0, 0])
     rec.log_trajectory("gt", gt_aligned[ok, :3, 3], traj.frame_indices[ok])
     for k in np.flatnonzero(ok):
@@ -123,6 +125,22 @@ def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict
             "errors/translation_m": float(np.linalg.norm(T[:3, 3] - G[:3, 3])),
             "errors/rotation_deg": float(geodesic_angle_deg(T[:3, :3], G[:3, :3])),
         })
+
+
+def _record_edge_errors(rec, odo: VisualOdometry, ground_truth: dict[int, np.ndarray]) -> None:
+    from vo.graph_errors import edge_errors, scale_to_estimate
+
+    estimate = odo.estimate
+    try:
+        errors = edge_errors([m[:3] for m in odo.graph.measurements()], ground_truth,
+                             scale_to_estimate(estimate, ground_truth))
+    except InputError as e:
+        log.info("no per-edge errors in the recording: %s", e)
+        return
+    if len(errors.edges):
+        rec.log_edge_errors({i: T[:3, 3] for i, T in estimate.items()}, [tuple(e) for e in errors.edges],
+                            errors.rotation_deg,
+                            errors.translation_pct, errors.severity())
 
 
 def _aligned_ground_truth(traj: Trajectory, ground_truth: dict[int, np.ndarray]) -> np.ndarray | None:
@@ -225,4 +243,4 @@ def run_sequence(
     if comparison is not None:
         summary["metrics"] = comparison.to_dict()
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges())
+    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges(), odo.graph)
