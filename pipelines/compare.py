@@ -45,6 +45,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="graph: rank the worst edges by rotation or translation error")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    from pipelines.options import check_float
+
+    check_float(args, "--delta", lo=0.0, lo_open=True)
+    check_float(args, "--max-diff", lo=0.0, lo_open=True)
+
+
 def _read(path: Path, fmt: str | None):
     import numpy as np
 
@@ -147,6 +154,7 @@ def format_edge_table(errors, worst: int, by: str) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_arguments(args)
     import json
 
     from vo.errors import InputError, OutputError

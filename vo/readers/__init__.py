@@ -25,7 +25,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from vo.errors import ConfigError, InputError
+from vo.errors import ConfigError, InputError, missing_reason
 from vo.readers.base import (
     IMAGE_SUFFIXES,
     NerfSplit,
@@ -81,7 +81,7 @@ def detect_format(path: str | Path) -> SequenceFormat:
             return SequenceFormat.NERF
         raise InputError("unknown sequence format (expected .mcap, a video file or transforms.json)", path)
     if not path.is_dir():
-        raise InputError("no such file or folder", path)
+        raise InputError(missing_reason(path), path)
     if (path / "transforms.json").is_file():
         return SequenceFormat.NERF
     from vo.readers.colmap import find_model
@@ -137,7 +137,7 @@ def open_sequence(
     """
     path = Path(path)
     if not path.exists():
-        raise InputError("no such file or folder", path)
+        raise InputError(missing_reason(path), path)
     if format is None:
         fmt = detect_format(path)
     else:
