@@ -393,19 +393,11 @@ def _load(path: Path, device: str, what: str):
     return load_model(path, device=device)
 
 
-def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
-                        baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
-                        data_options=None, device: str | None = None, record: str | Path | None = None,
-                        progress: bool = False, synthetic_frames: int = 16,
-                        no_motion: bool = False) -> EvalResult:
-    """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
-    (``synthetic:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``), with ``ray_regression*`` from
-    ``baseline_checkpoint`` when given and the no-motion reference row with ``no_motion``."""
-    from models.data import DataOptions, load_eval_scenes
+def build_predictors(checkpoint: str | Path | None, baseline_checkpoint: str | Path | None, no_motion: bool,
+                     device: str) -> tuple[list[Predictor], dict[str, Any], Any]:
+    """The method rows of an evaluation: ``(predictors, description, the main model)``."""
     from models.estimator import DEFAULT_CHECKPOINT
 
-    options = options or EvalOptions()
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     model, meta = _load(ckpt, device, "model")
     predictors: list[Predictor] = [ModelPredictor(model, device)]
@@ -418,6 +410,22 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
         description["baseline_step"] = base_meta.get("step")
     if no_motion:
         predictors.append(NoMotionPredictor(model.cfg.image_size))
+    return predictors, description, model
+
+
+def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
+                        baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
+                        data_options=None, device: str | None = None, record: str | Path | None = None,
+                        progress: bool = False, synthetic_frames: int = 16,
+                        no_motion: bool = False) -> EvalResult:
+    """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
+    (``synthetic:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``), with ``ray_regression*`` from
+    ``baseline_checkpoint`` when given and the no-motion reference row with ``no_motion``."""
+    from models.data import DataOptions, load_eval_scenes
+
+    options = options or EvalOptions()
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    predictors, description, model = build_predictors(checkpoint, baseline_checkpoint, no_motion, device)
     data_options = data_options or DataOptions(crop=options.crop)
     scenes = load_eval_scenes(source, model.cfg.image_size, options=data_options,
                               min_frames=max(options.num_frames), synthetic_frames=synthetic_frames)

@@ -20,7 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, metavar="SOURCE",
                         help="synthetic:SEED0-SEED1 (object scenes, inclusive) | co3d:ROOT (test split) | "
                              "nerf:PATH (transforms.json set, one scene) | seq:PATH (any sequence with "
-                             "ground truth)")
+                             "ground truth) | pairs:FILE (two-view pairs file: pose AUC @5/10/20°)")
+    parser.add_argument("--images", type=Path, metavar="DIR",
+                        help="pairs: folder the image names are relative to (default: the pairs file's)")
     parser.add_argument("--no-motion", action="store_true",
                         help="add the reference row of a predictor that puts every camera at the same pose")
     parser.add_argument("--baseline-checkpoint", type=Path, metavar="PATH",
@@ -61,10 +63,21 @@ def main(args: argparse.Namespace) -> int:
         cats = tuple(c.strip() for c in cats.split(",") if c.strip())
     options = EvalOptions(orderings=args.orderings, seed=args.seed, crop=CropMode(args.crop))
     data_options = DataOptions(crop=CropMode(args.crop), co3d_categories=cats)
-    result = evaluate_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
-                                 options=options, data_options=data_options,
-                                 device=args.device, record=args.save, progress=not args.no_progress,
-                                 synthetic_frames=args.synthetic_frames, no_motion=args.no_motion)
+    if args.data.startswith("pairs:") or args.images is not None:
+        from models.twoview import evaluate_pairs_checkpoint
+
+        if not args.data.startswith("pairs:"):
+            from vo.errors import ConfigError
+
+            raise ConfigError("--images is only for --data pairs:FILE")
+        result = evaluate_pairs_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
+                                           no_motion=args.no_motion, images_dir=args.images, device=args.device,
+                                           progress=not args.no_progress)
+    else:
+        result = evaluate_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
+                                     options=options, data_options=data_options,
+                                     device=args.device, record=args.save, progress=not args.no_progress,
+                                     synthetic_frames=args.synthetic_frames, no_motion=args.no_motion)
     print(result.to_markdown(), end="")
     rate = result.windows / result.seconds if result.seconds > 0 else float("nan")
     print(f"{result.windows} windows in {result.seconds:.1f} s ({rate:.1f} windows/s)")
