@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--split", choices=["train", "val", "test", "all"], default=None,
                      help="split of a NeRF-synthetic folder (default train)")
     src.add_argument("--intrinsics", type=Path, default=None, help="intrinsics yaml/json (fx fy cx cy [distortion])")
+    src.add_argument("--fov", type=float, default=None, metavar="DEG",
+                     help="horizontal field of view for an image folder or video without intrinsics")
     src.add_argument("--topic", default=None, help="MCAP image topic")
     src.add_argument("--start", type=int, default=0, help="first frame")
     src.add_argument("--end", type=int, default=None, help="stop before this frame")
@@ -164,7 +166,7 @@ def main(args: argparse.Namespace) -> int:
     check_arguments(args)
     reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
                            start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort,
-                           split=args.split)
+                           split=args.split, fov_deg=args.fov)
     estimator, model_name = build_estimator(args)
     out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
     check_writable_dir(out_dir)  # fail before the run, not after it

@@ -260,3 +260,57 @@ def test_vo_run_on_each_layout_without_flags(tmp_path, rng):
         summary = json.loads((out / "summary.json").read_text())
         assert summary["format"] == name and summary["frames"] == 8
         assert summary["metrics"]["ate"]["rmse"] < 1e-6
+
+
+# --------------------------------------------------------------------------------------------- no intrinsics file
+
+
+def write_jpegs(folder: Path, rng, exif_ifd: dict | None, n=3) -> None:
+    from PIL import Image
+
+    folder.mkdir(parents=True)
+    for k in range(n):
+        im = Image.fromarray(textured(rng))
+        exif = Image.Exif()
+        if exif_ifd:
+            exif.get_ifd(0x8769).update(exif_ifd)
+        im.save(folder / f"img{k}.jpg", exif=exif)
+
+
+def test_exif_focal_length_and_fov(tmp_path, rng, caplog):
+    write_jpegs(tmp_path / "f35", rng, {0xA405: 28})  # FocalLengthIn35mmFilm
+    reader = open_sequence(tmp_path / "f35")
+    K = reader.intrinsics
+    assert K.fx == K.fy == pytest.approx(28 * W / 36, abs=1e-12) and (K.cx, K.cy) == ((W - 1) / 2, (H - 1) / 2)
+    assert "EXIF" in caplog.text and "28 mm (35 mm equivalent)" in caplog.text
+    write_jpegs(tmp_path / "plane", rng, {0x920A: 4.2, 0xA20E: 2000.0, 0xA210: 3})  # 2000 px per cm
+    assert open_sequence(tmp_path / "plane").intrinsics.fx == pytest.approx(4.2 * 2000 / 10, abs=1e-9)
+
+    reader = open_sequence(tmp_path / "f35", fov_deg=90.0)  # an explicit field of view wins over EXIF
+    assert reader.intrinsics.fx == pytest.approx(W / 2, abs=1e-12)
+    write_yaml(tmp_path / "f35" / "intrinsics.yaml", {"fx": 40.0, "fy": 40.0, "cx": 30.0, "cy": 20.0})
+    assert open_sequence(tmp_path / "f35").intrinsics.fx == 40.0  # a file wins over EXIF
+    with pytest.raises(ConfigError, match="--intrinsics or --fov, not both"):
+        open_sequence(tmp_path / "f35", fov_deg=60.0, intrinsics=tmp_path / "f35" / "intrinsics.yaml")
+    with pytest.raises(ConfigError, match=r"--fov must be .* in \(0, 180\)"):
+        open_sequence(tmp_path / "f35", fov_deg=180.0)
+
+
+def test_no_intrinsics_at_all_names_both_options(tmp_path, rng):
+    write_jpegs(tmp_path / "plain", rng, None)
+    with pytest.raises(InputError, match="no EXIF focal length") as err:
+        open_sequence(tmp_path / "plain")
+    assert "--intrinsics FILE" in str(err.value) and "--fov DEG" in str(err.value)
+    assert_names(err, tmp_path / "plain")
+    proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", str(tmp_path / "plain"), "--no-record",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--fov DEG" in proc.stderr
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (W, H))
+    for _ in range(3):
+        writer.write(textured(rng))
+    writer.release()
+    with pytest.raises(InputError, match="beside the video, or pass --intrinsics FILE"):
+        open_sequence(video)
+    assert open_sequence(video, fov_deg=60.0).intrinsics.fx == pytest.approx(W / 2 / np.tan(np.pi / 6), abs=1e-9)

@@ -83,6 +83,8 @@ class OpenOptions:
             raise ConfigError(f"stride must be an integer >= 1, got {self.stride!r}")
         if not (math.isfinite(self.max_time_diff) and self.max_time_diff > 0):
             raise ConfigError(f"max_time_diff must be a positive number of seconds, got {self.max_time_diff!r}")
+        if self.fov_deg is not None and self.intrinsics is not None:
+            raise ConfigError("give --intrinsics or --fov, not both")
         if self.fov_deg is not None and not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 180):
             raise ConfigError(f"--fov must be a horizontal field of view in degrees in (0, 180), got {self.fov_deg!r}")
 

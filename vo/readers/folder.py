@@ -1,7 +1,7 @@
 """A folder of images in natural order (frame2 < frame10) with an intrinsics yaml/json.
 
-Intrinsics: the ``intrinsics`` option, else ``intrinsics.yaml``/``.yml``/``.json`` in the folder or beside it
-(in its parent). No timestamps: a frame's timestamp is its index.
+Intrinsics: the ``intrinsics`` option, else the ``fov_deg`` option, else ``intrinsics.yaml``/``.yml``/``.json``
+in the folder or beside it (in its parent), else the first image's EXIF focal length (:mod:`vo.readers.exif`). No timestamps: a frame's timestamp is its index.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from vo.readers.base import (
     list_images,
     resolve_intrinsics,
 )
+from vo.readers.exif import missing_intrinsics
 
 
 def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
@@ -28,16 +29,15 @@ def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
     if not images:
         raise InputError("folder has no images", folder)
     size = image_size(images[0])
-    resolved = resolve_intrinsics(options, size, folder, folder.parent)
-    if resolved is None:
-        raise InputError(
-            "missing intrinsics: put intrinsics.yaml/.json (fx fy cx cy) in or beside the folder, or pass one", folder
-        )
+    resolved = None if options.fov_deg is not None else resolve_intrinsics(options, size, folder, folder.parent)
+    intrinsics = resolved[0] if resolved is not None else missing_intrinsics(
+        options, size, images[0], folder,
+        "put intrinsics.yaml/.json (fx fy cx cy) in or beside the folder (the images have no EXIF focal length)")
     return ImageFilesReader(
         name=folder.resolve().name,
         fmt=SequenceFormat.FOLDER,
         source=folder,
-        intrinsics=resolved[0],
+        intrinsics=intrinsics,
         timestamps=np.arange(len(images), dtype=np.float64),
         ground_truth={},
         options=options,

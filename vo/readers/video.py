@@ -1,7 +1,7 @@
 """Video files, read with OpenCV (``cv2.VideoCapture``).
 
 Intrinsics: the ``intrinsics`` option, else ``<video>.yaml``/``.yml``/``.json`` (same stem) or
-``intrinsics.yaml``/``.json`` beside the video. Opening scans the stream once (``grab``, no colour conversion)
+``intrinsics.yaml``/``.json`` beside the video, else the ``fov_deg`` option (which also overrides those files). Opening scans the stream once (``grab``, no colour conversion)
 for the exact frame count and each frame's ``CAP_PROP_POS_MSEC``; where the container gives no usable times,
 timestamps are index / fps (or the index when the fps is unknown).
 """
@@ -23,6 +23,7 @@ from vo.readers.base import (
     find_intrinsics_file,
     load_intrinsics_file,
 )
+from vo.readers.exif import missing_intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -91,17 +92,16 @@ def open_reader(path: Path, options: OpenOptions) -> VideoReader:
         raise InputError("not a file", path)
     timestamps, fps, size = scan_video(path)
     intrinsics_path = options.intrinsics
-    if intrinsics_path is None:
+    if intrinsics_path is None and options.fov_deg is None:
         beside = [path.with_suffix(s) for s in (".yaml", ".yml", ".json")]
         intrinsics_path = next((p for p in beside if p.is_file()), None) or find_intrinsics_file(path.parent)
     if intrinsics_path is None:
-        raise InputError(
-            f"missing intrinsics: put {path.stem}.yaml or intrinsics.yaml (fx fy cx cy) beside the video, or pass one",
-            path,
-        )
-    if not Path(intrinsics_path).is_file():
-        raise InputError("intrinsics file not found", intrinsics_path)
-    intrinsics = load_intrinsics_file(Path(intrinsics_path), size)
+        intrinsics = missing_intrinsics(options, size, None, path,
+                                        f"put {path.stem}.yaml or intrinsics.yaml (fx fy cx cy) beside the video")
+    else:
+        if not Path(intrinsics_path).is_file():
+            raise InputError("intrinsics file not found", intrinsics_path)
+        intrinsics = load_intrinsics_file(Path(intrinsics_path), size)
     return VideoReader(
         name=path.stem,
         fmt=SequenceFormat.VIDEO,
