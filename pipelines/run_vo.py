@@ -30,9 +30,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="network poses from the pose head or from the classical conversion of its rays")
     fe.add_argument("--window", type=int, default=None, help="frames per window (default: the model's maximum, 8)")
     fe.add_argument("--window-stride", type=int, default=None, help="keyframes between window starts (default N/2)")
-    fe.add_argument("--features", choices=["orb", "sift"], default="orb", help="OpenCV front-end features")
-    fe.add_argument("--max-features", type=int, default=4000, help="OpenCV front-end features per frame")
-    fe.add_argument("--keyframes", choices=["all", "parallax"], default="all", help="keyframe selection")
+    fe.add_argument("--features", choices=["klt", "orb", "sift", "xfeat"], default="klt",
+                    help="classical front-end tracks: KLT on corners (default), or ORB / SIFT / XFeat descriptors")
+    fe.add_argument("--geometry", choices=["poselib", "opencv"], default="poselib",
+                    help="classical front-end robust estimators: PoseLib LO-RANSAC (default) or OpenCV")
+    fe.add_argument("--refine", choices=["none", "ba"], default="none",
+                    help="ba: local bundle adjustment of each window (GTSAM), any front-end's poses as initial values")
+    fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
+    fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
+                    help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
+                         "survival of its own tracks — all frames otherwise)")
     fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
     fe.add_argument("--device", default="cpu", help="torch device for the network")
     be = p.add_argument_group("back-end")
@@ -58,13 +65,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_estimator(args: argparse.Namespace):
     """The window estimator the options ask for, and a short name of the model for output names."""
+    est, name = _build_window_estimator(args)
+    if getattr(args, "refine", "none") == "ba":
+        from vo.frontend.bundle import BundleAdjustedEstimator
+
+        return BundleAdjustedEstimator(est), f"{name}-ba"
+    return est, name
+
+
+def _build_window_estimator(args: argparse.Namespace):
     from vo.odometry import GroundTruthEstimator
-    from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+    from vo.opencv_frontend import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
 
     if args.frontend == "oracle":
         return GroundTruthEstimator(args.window or 8), "oracle"
     if args.frontend == "opencv":
-        est = OpenCVWindowEstimator(args.window or 8, FeatureKind(args.features), max_features=args.max_features)
+        est = TrackWindowEstimator(args.window or 8, FeatureKind(args.features),
+                                   WindowConfig(solver=GeometrySolver(args.geometry)), max_features=args.max_features)
         return est, f"opencv-{args.features}"
     from models.checkpoint import load_model
     from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
@@ -119,7 +136,7 @@ def main(args: argparse.Namespace) -> int:
     rrd = None if args.no_record else (args.save or default_recording_path(reader.name, model_name))
     config = OdometryConfig(
         window_stride=args.window_stride,
-        keyframes=KeyframePolicy(args.keyframes),
+        keyframes=KeyframePolicy(args.keyframes or ("tracks" if args.frontend == "opencv" else "all")),
         min_parallax_px=args.min_parallax,
         sigma_mode=SigmaMode(args.sigma_mode),
         rotation_sigma_deg=args.rotation_sigma_deg,

@@ -139,8 +139,10 @@ def test_opencv_frontend_on_synthetic_sequence(tmp_path):
 
     seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=48, width=320, height=240, seed=3))
     write_tum_layout(seq, tmp_path / "seq")
-    res = run_sequence(open_sequence(tmp_path / "seq"), OpenCVWindowEstimator(8, FeatureKind.SIFT), tmp_path / "o")
-    assert res.comparison.ate.percent_of_path < 3.0
+    for kind, limit in ((FeatureKind.KLT, 2.0), (FeatureKind.SIFT, 6.0)):
+        res = run_sequence(open_sequence(tmp_path / "seq"), OpenCVWindowEstimator(8, kind), tmp_path / "o",
+                           OdometryConfig(keyframes=KeyframePolicy.TRACKS))
+        assert res.comparison.ate.percent_of_path < limit, kind
 
 
 def test_sim3_graph_keeps_exact_windows_exact(synthetic_sequence, tmp_path):

@@ -61,6 +61,7 @@ class WindowEstimate:
     timings: dict[str, float] = field(default_factory=dict)
     quality: WindowQuality = WindowQuality.OK
     warnings: list[str] = field(default_factory=list)
+    refine: dict[str, float] = field(default_factory=dict)  # a refinement's before/after figures (--refine ba)
 
 
 class WindowEstimator(Protocol):
@@ -86,6 +87,7 @@ class GroundTruthEstimator:
 class KeyframePolicy(StrEnum):
     ALL = "all"
     PARALLAX = "parallax"
+    TRACKS = "tracks"  # the estimator's own decision from its feature tracks (parallax and track survival)
 
 
 class SigmaMode(StrEnum):
@@ -159,6 +161,9 @@ class VisualOdometry:
         self.frames_seen.append((frame.index, frame.timestamp))
         self._last_frame = frame
         t0 = time.perf_counter()
+        observe = getattr(self.estimator, "observe", None)
+        if observe is not None:  # estimators that track features see every frame once, keyframe or not
+            observe(frame)
         is_kf = self._is_keyframe(frame)
         self.timings["keyframes"] += time.perf_counter() - t0
         if is_kf:
@@ -192,6 +197,10 @@ class VisualOdometry:
     def _is_keyframe(self, frame: Frame) -> bool:
         if self.cfg.keyframes is KeyframePolicy.ALL:
             return True
+        if self.cfg.keyframes is KeyframePolicy.TRACKS:
+            if not hasattr(self.estimator, "is_keyframe"):
+                raise InputError("keyframes by tracks need a front-end that tracks features (--frontend opencv)")
+            return bool(self.estimator.is_keyframe(frame))
         gray = _small_gray(frame.image)
         if self._last_kf_gray is None or self._frames_since_kf + 1 >= self.cfg.max_frame_gap:
             self._last_kf_gray, self._frames_since_kf = gray, 0

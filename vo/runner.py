@@ -99,6 +99,8 @@ class _RunHooks:
         for name, image in est.renders.items():
             rec.log_render(name, image)
         rec.log_scalars({f"timing/{k}_ms": 1000.0 * v for k, v in est.timings.items()})
+        if est.refine:
+            rec.log_scalars({f"refine/{k}": v for k, v in est.refine.items()})
         for w in odo.warnings[len(getattr(self, "_warned", [])):]:
             rec.log_warning(w)
         self._warned = list(odo.warnings)
@@ -222,6 +224,8 @@ def run_sequence(
         "frames_per_s": n / total_s if total_s > 0 else None,
         "warnings": odo.warnings + list(getattr(estimator, "warnings", [])),
     }
+    if hasattr(estimator, "summary") and callable(estimator.summary):  # a refinement's before/after figures
+        summary["refine"] = estimator.summary()
     if comparison is not None:
         summary["metrics"] = comparison.to_dict()
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))

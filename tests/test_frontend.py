@@ -1,0 +1,144 @@
+"""The classical front-end: KLT tracks, PoseLib / OpenCV geometry, degenerate windows, and whole runs against the
+plain frame-to-frame VO."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vo.frames import CameraIntrinsics, Frame
+from vo.frontend.baseline import frame_to_frame_vo
+from vo.frontend.geometry import GeometrySolver, absolute_pose, relative_pose
+from vo.frontend.tracks import FeatureKind, KLTTracker, TrackerConfig
+from vo.frontend.window import TrackWindowEstimator
+from vo.geometry import geodesic_angle_deg, se3_from_Rt, se3_inverse, so3_exp
+from vo.metrics import Alignment, ate
+from vo.odometry import WindowQuality
+from vo.synth import SceneKind, SynthConfig, generate_sequence, render_views
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=60, width=320, height=240, seed=3))
+
+
+def _texture(rng, h=240, w=320):
+    import cv2
+
+    img = rng.random((h // 8, w // 8)).astype(np.float32)
+    return (cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+
+
+def test_klt_tracks_follow_a_known_shift_and_keep_their_ids(rng):
+    import cv2
+
+    img = _texture(rng)
+    M = np.float32([[1, 0, 2.5], [0, 1, -1.5]])
+    moved = cv2.warpAffine(img, M, (320, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    tr = KLTTracker(TrackerConfig(max_corners=300))
+    tr.process(0, img)
+    tr.process(1, moved)
+    ids, a, b = tr.tracks.common(0, 1)
+    inside = (a[:, 0] > 30) & (a[:, 0] < 290) & (a[:, 1] > 30) & (a[:, 1] < 210)
+    assert len(ids) > 150 and tr.last_survival > 0.8
+    # Sub-pixel: the flow of interior corners is the shift to 0.05 px (median).
+    assert np.median(np.abs(b[inside] - a[inside] - [2.5, -1.5])) < 0.05
+
+
+def test_klt_forward_backward_check_drops_tracks_on_a_changed_region(rng):
+    img = _texture(rng)
+    other = img.copy()
+    other[:, 160:] = _texture(np.random.default_rng(99))[:, 160:]  # the right half is a different scene
+    tr = KLTTracker(TrackerConfig(max_corners=300, redetect_fraction=0.0))
+    tr.process(0, img)
+    tr.process(1, other)
+    _, a, _ = tr.tracks.common(0, 1)
+    left = (a[:, 0] < 150).sum()
+    right = (a[:, 0] > 170).sum()
+    assert left > 80 and right < 0.1 * left
+
+
+def _matches(rng, n=300, outliers=0.3, noise_px=0.3):
+    K = np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]])
+    X = rng.uniform([-3, -2, 4], [3, 2, 10], (n, 3))
+    T_b_from_a = se3_from_Rt(so3_exp(np.array([0.02, -0.15, 0.01])), np.array([0.5, 0.05, 0.1]))
+
+    def project(T, X):
+        x = (X @ T[:3, :3].T + T[:3, 3]) @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    pa = project(np.eye(4), X) + rng.normal(0, noise_px, (n, 2))
+    pb = project(T_b_from_a, X) + rng.normal(0, noise_px, (n, 2))
+    bad = rng.random(n) < outliers
+    pb[bad] = rng.uniform([0, 0], [640, 480], (bad.sum(), 2))
+    return K, X, T_b_from_a, pa, pb, bad
+
+
+@pytest.mark.parametrize("solver", list(GeometrySolver))
+def test_relative_and_absolute_pose_with_outliers(solver):
+    K, X, T, pa, pb, bad = _matches(np.random.default_rng(5))
+    fit = relative_pose(pa, pb, K, (640, 480), solver, 1.0)
+    assert geodesic_angle_deg(fit.T_b_from_a[:3, :3], T[:3, :3]) < 0.1
+    t_dir = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert np.degrees(np.arccos(np.clip(fit.T_b_from_a[:3, 3] @ t_dir, -1, 1))) < 1.0
+    assert (fit.inliers & bad).sum() < 0.03 * bad.sum() and (fit.inliers & ~bad).mean() > 0.5 * (~bad).mean()
+    pnp = absolute_pose(pb, X, K, (640, 480), solver, 2.0)
+    assert geodesic_angle_deg(pnp.T_b_from_a[:3, :3], T[:3, :3]) < 0.1
+    assert np.linalg.norm(pnp.T_b_from_a[:3, 3] - T[:3, 3]) < 0.01
+
+
+def _frames(images, K, T=None):
+    h, w = images.shape[1:3]
+    intr = CameraIntrinsics.from_K(K, w, h)
+    return [Frame(i, i / 30.0, im, intr, None if T is None else T[i]) for i, im in enumerate(images)]
+
+
+def test_pure_rotation_window_gives_rotations_only(walk):
+    # Eight views from one centre, panning by 0.8° per frame: no parallax, rotations from the homography.
+    T0 = walk.T_world_from_cam[0]
+    T = np.stack([T0 @ se3_from_Rt(so3_exp(np.array([0.0, np.radians(0.8) * k, 0.0])), np.zeros(3))
+                  for k in range(8)])
+    frames = _frames(render_views(walk.scene, walk.K, T, 320, 240), walk.K)
+    est = TrackWindowEstimator(8, FeatureKind.KLT).estimate(frames)
+    assert est.quality is WindowQuality.ROTATION_ONLY and est.warnings
+    assert np.allclose(est.T_win_from_cam[:, :3, 3], 0.0)
+    for k in range(8):
+        R_true = T0[:3, :3].T @ T[k, :3, :3]
+        assert geodesic_angle_deg(est.T_win_from_cam[k, :3, :3], R_true) < 0.2
+
+
+def test_static_and_blank_windows_are_held(walk):
+    still = _frames(np.repeat(walk.images[:1], 8, axis=0), walk.K)
+    est = TrackWindowEstimator(8, FeatureKind.KLT).estimate(still)
+    assert est.quality is WindowQuality.HELD and "no motion" in est.warnings[0]
+    assert np.allclose(est.T_win_from_cam, np.eye(4))
+    blank = _frames(np.full((8, 240, 320, 3), 128, np.uint8), walk.K)
+    est = TrackWindowEstimator(8, FeatureKind.KLT).estimate(blank)
+    assert est.quality is WindowQuality.HELD and "too few tracks" in est.warnings[0]
+
+
+def test_moving_window_matches_ground_truth(walk):
+    frames = _frames(walk.images[:8], walk.K)
+    est = TrackWindowEstimator(8, FeatureKind.KLT).estimate(frames)
+    assert est.quality is WindowQuality.OK
+    T_gt = np.stack([se3_inverse(walk.T_world_from_cam[0]) @ T for T in walk.T_world_from_cam[:8]])
+    for k in range(8):
+        assert geodesic_angle_deg(est.T_win_from_cam[k, :3, :3], T_gt[k, :3, :3]) < 0.2
+    r = ate(est.T_win_from_cam, T_gt, Alignment.SIM3)
+    assert r.rmse / r.path_length < 0.02
+
+
+def test_klt_run_beats_the_frame_to_frame_baseline(walk, tmp_path):
+    from vo.odometry import KeyframePolicy, OdometryConfig
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    res = run_sequence(open_sequence(tmp_path / "seq"), TrackWindowEstimator(8, FeatureKind.KLT), tmp_path / "o",
+                       OdometryConfig(keyframes=KeyframePolicy.TRACKS))
+    ours = res.comparison.ate.percent_of_path
+    _, T = frame_to_frame_vo(iter(open_sequence(tmp_path / "seq")), FeatureKind.SIFT)
+    r = ate(T, walk.T_world_from_cam, Alignment.SIM3)
+    base = r.rmse / r.path_length * 100
+    assert ours < 2.0 and ours < 0.5 * base

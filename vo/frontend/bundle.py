@@ -1,0 +1,235 @@
+"""Local bundle adjustment in GTSAM over each window, usable with every window estimator (``--refine ba``).
+
+:class:`BundleAdjustedEstimator` wraps an estimator: its window poses are the initial values; landmarks are the
+feature tracks seen in at least ``min_views`` frames of the window (the estimator's own tracks when it has them,
+KLT tracks otherwise), triangulated from the initial poses. The graph holds camera poses (``Pose3``, camera to
+reference) and landmarks (``Point3``) with one ``GenericProjectionFactorCal3_S2`` (Huber kernel) per observation.
+
+Gauge and scale: the adjuster keeps its own chain of refined poses. A window's frames that an earlier window
+already refined (the overlap, ≥ 2 frames with the default stride) enter the graph as constants, and the window's
+initial poses are brought onto them by a similarity first, so the new frames and landmarks take their scale from
+the frames already adjusted, through the shared tracks, instead of from a per-window fit. The first window fixes
+its first pose and softly holds the last, which sets its scale.
+
+Windows the estimator could not determine (``quality`` not OK) pass through untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from vo.frames import Frame
+from vo.frontend.tracks import KLTTracker, TrackerConfig
+from vo.geometry import se3_inverse
+from vo.odometry import WindowEstimate, WindowQuality
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BundleConfig:
+    pixel_sigma: float = 1.0
+    huber_k: float = 1.345  # in sigmas
+    min_views: int = 3
+    max_landmarks: int = 600
+    max_init_error_px: float = 8.0  # triangulated landmarks reprojecting worse than this are left out
+    max_iterations: int = 15
+
+
+def _X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def _L(j: int) -> int:
+    return gtsam.symbol("l", j)
+
+
+def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]]):
+    """Linear multi-view triangulation. ``T_cam_from_ref`` ``(V, 4, 4)``; ``obs`` per landmark ``(views (m,),
+    pixels (m, 2))``. Returns points ``(L, 3)`` in the reference frame and their worst reprojection error (px)."""
+    P = K @ T_cam_from_ref[:, :3]  # (V, 3, 4)
+    X = np.zeros((len(obs), 3))
+    worst = np.full(len(obs), np.inf)
+    for j, (views, px) in enumerate(obs):
+        Pv = P[views]  # (m, 3, 4)
+        A = np.concatenate([px[:, :1] * Pv[:, 2] - Pv[:, 0], px[:, 1:] * Pv[:, 2] - Pv[:, 1]])  # (2m, 4)
+        h = np.linalg.svd(A)[2][-1]
+        if abs(h[3]) < 1e-12:
+            continue
+        X[j] = h[:3] / h[3]
+        x = Pv @ np.append(X[j], 1.0)  # (m, 3)
+        if (x[:, 2] <= 0).any():
+            continue
+        worst[j] = float(np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1).max())
+    return X, worst
+
+
+class BundleAdjustedEstimator:
+    """``inner``'s window poses refined by a local bundle adjustment (see the module docstring)."""
+
+    def __init__(self, inner, config: BundleConfig | None = None):
+        self.inner = inner
+        self.window_size = inner.window_size
+        self.cfg = config or BundleConfig()
+        self._own_tracker = getattr(inner, "tracks", None) is None
+        self.tracker = KLTTracker(TrackerConfig()) if self._own_tracker else None
+        self.tracks = inner.tracks if not self._own_tracker else self.tracker.tracks
+        self._last_index: int | None = None
+        self._T_ref_from_cam: dict[int, np.ndarray] = {}  # refined poses so far, in the adjuster's chain frame
+        self.windows: list[dict[str, float]] = []  # per window: before/after reprojection error, sizes, time
+        self.warnings: list[str] = getattr(inner, "warnings", [])
+
+    def observe(self, frame: Frame) -> None:
+        if not self._own_tracker:
+            self.inner.observe(frame)
+        elif self._last_index is None or frame.index > self._last_index:
+            self.tracker.process(frame.index, frame.image)
+            self._last_index = frame.index
+
+    def __getattr__(self, name):  # is_keyframe and the like come from the wrapped estimator
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def estimate(self, frames: list[Frame]) -> WindowEstimate:
+        for f in frames:
+            self.observe(f)
+        est = self.inner.estimate(frames)
+        if self._own_tracker:
+            self.tracks.forget_before(frames[0].index)
+        if est.quality is not WindowQuality.OK:
+            return est
+        t0 = time.perf_counter()
+        refined, stats = self._adjust(frames, np.asarray(est.T_win_from_cam, np.float64))
+        stats["time_ms"] = 1000.0 * (time.perf_counter() - t0)
+        if refined is not None:
+            est.T_win_from_cam = refined
+        self.windows.append(stats)
+        est.refine = {k: float(v) for k, v in stats.items()}
+        est.timings = {**est.timings, "bundle": stats["time_ms"] / 1000.0}
+        return est
+
+    def _initial(self, ids: list[int], T_win: np.ndarray) -> tuple[np.ndarray, list[int]]:
+        """Window poses mapped into the chain frame, and the indices of the frames held fixed.
+
+        With ≥ 2 frames already refined: the rotation and position of the first of them, and the least-squares
+        scale of the window's relative translations on them (centres along a road are nearly collinear, so a
+        similarity from centres alone would leave the roll free). Otherwise the window starts the chain (or
+        re-anchors it on its one known frame) with its span scaled to 1.
+        """
+        fixed = [k for k, i in enumerate(ids) if i in self._T_ref_from_cam]
+        a = fixed[0] if fixed else 0
+        T_a = self._T_ref_from_cam[ids[a]] if fixed else np.eye(4)
+        if len(fixed) >= 2:
+            tw = np.stack([T_win[k, :3, 3] - T_win[a, :3, 3] for k in fixed[1:]])
+            tr = np.stack([self._T_ref_from_cam[ids[k]][:3, 3] - T_a[:3, 3] for k in fixed[1:]])
+            R = T_a[:3, :3] @ T_win[a, :3, :3].T
+            tw = tw @ R.T
+            s = float((tw * tr).sum() / max((tw * tw).sum(), 1e-18))
+            if not s > 0:
+                s, fixed = 1.0, fixed[:1]
+        else:
+            fixed = fixed[:1]
+            R = T_a[:3, :3] @ T_win[a, :3, :3].T
+            s = 1.0 / max(np.linalg.norm(T_win[:, :3, 3] - T_win[a, :3, 3], axis=1).max(), 1e-12)
+        out = np.empty_like(T_win)
+        for k in range(len(ids)):
+            out[k] = np.eye(4)
+            out[k, :3, :3] = R @ T_win[k, :3, :3]
+            out[k, :3, 3] = T_a[:3, 3] + s * R @ (T_win[k, :3, 3] - T_win[a, :3, 3])
+        for k in fixed:
+            out[k] = self._T_ref_from_cam[ids[k]] if ids[k] in self._T_ref_from_cam else out[k]
+        return out, fixed
+
+    def _adjust(self, frames: list[Frame], T_win: np.ndarray):
+        c = self.cfg
+        ids = [f.index for f in frames]
+        K = frames[0].intrinsics.K
+        T_init, fixed = self._initial(ids, T_win)
+        T_cam_from_ref = np.stack([se3_inverse(T) for T in T_init])
+        # Landmarks: tracks with ≥ min_views observations in the window.
+        per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+        for k, i in enumerate(ids):
+            tid, pts = self.tracks.observations(i)
+            for t, p in zip(tid.tolist(), pts, strict=True):
+                views = per_track.setdefault(t, ([], []))
+                views[0].append(k)
+                views[1].append(p)
+        tracks = [(np.array(v), np.array(p)) for v, p in per_track.values() if len(v) >= c.min_views]
+        tracks.sort(key=lambda vp: -len(vp[0]))
+        tracks = tracks[: c.max_landmarks]
+        X, worst = triangulate_tracks(K, T_cam_from_ref, tracks)
+        good = np.flatnonzero(worst < c.max_init_error_px)
+        stats = {"landmarks": float(len(good)), "fixed_frames": float(len(fixed))}
+        if len(good) < 20:
+            stats.update(reproj_before_px=float("nan"), reproj_after_px=float("nan"))
+            return None, stats
+        cal = gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2])
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k),
+                                               gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for k in range(len(ids)):
+            values.insert(_X(k), gtsam.Pose3(T_init[k]))
+        for k in fixed:
+            graph.add(gtsam.NonlinearEqualityPose3(_X(k), gtsam.Pose3(T_init[k])))
+        if len(fixed) < 2:  # a new chain: its first pose fixed, the last softly held (sets the scale)
+            if not fixed:
+                fixed = [0]
+                graph.add(gtsam.NonlinearEqualityPose3(_X(0), gtsam.Pose3(T_init[0])))
+            graph.add(gtsam.PriorFactorPose3(_X(len(ids) - 1), gtsam.Pose3(T_init[-1]),
+                                             gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.01] * 3])))
+        obs_all = []
+        for j in good:
+            views, px = tracks[j]
+            values.insert(_L(j), gtsam.Point3(*X[j]))
+            for k, p in zip(views.tolist(), px, strict=True):
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
+                obs_all.append((k, j, p))
+        before = _reprojection_rms(values, obs_all, cal)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(c.max_iterations)
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        except RuntimeError as e:  # an indeterminate system: keep the estimator's poses
+            log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], e)
+            stats.update(reproj_before_px=before, reproj_after_px=before)
+            self._remember(ids, T_init)
+            return T_init, stats
+        after = _reprojection_rms(result, obs_all, cal)
+        stats.update(reproj_before_px=before, reproj_after_px=after)
+        T_out = np.stack([result.atPose3(_X(k)).matrix() for k in range(len(ids))])
+        self._remember(ids, T_out)
+        return T_out, stats
+
+    def _remember(self, ids: list[int], T_ref_from_cam: np.ndarray) -> None:
+        for i, T in zip(ids, T_ref_from_cam, strict=True):
+            self._T_ref_from_cam.setdefault(i, T)  # frames already adjusted stay as they were (they were fixed)
+        for i in [i for i in self._T_ref_from_cam if i < ids[0]]:
+            del self._T_ref_from_cam[i]
+
+    def summary(self) -> dict:
+        """Medians over the refined windows: reprojection error before and after (px), landmarks, time (ms)."""
+        if not self.windows:
+            return {"windows": 0}
+        keys = ("reproj_before_px", "reproj_after_px", "landmarks", "time_ms")
+        med = {k: float(np.nanmedian([w[k] for w in self.windows])) for k in keys}
+        return {"windows": len(self.windows), **{f"median_{k}": v for k, v in med.items()}}
+
+
+def _reprojection_rms(values: gtsam.Values, obs: list, cal: gtsam.Cal3_S2) -> float:
+    """RMS reprojection error (px), each residual clipped at 10 px so a few outliers do not hide the fit."""
+    errs = []
+    for k, j, p in obs:
+        cam = gtsam.PinholeCameraCal3_S2(values.atPose3(_X(k)), cal)
+        try:
+            e = np.linalg.norm(cam.project(values.atPoint3(_L(j))) - p)
+        except RuntimeError:
+            e = 10.0
+        errs.append(min(e, 10.0))
+    return float(np.sqrt(np.mean(np.square(errs))))

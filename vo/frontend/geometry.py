@@ -1,0 +1,122 @@
+"""Robust two-view and absolute pose on pixel matches: PoseLib's LO-RANSAC (with its non-linear refinement) or
+OpenCV's estimators, behind one interface so the two can be compared on the same matches.
+
+Poses are ``T_b_from_a`` (4, 4): the second camera's pose in the first's frame, inverted (x_b = R x_a + t).
+Relative translations have unit length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import cv2
+import numpy as np
+
+from vo.geometry import se3_from_Rt
+
+
+class GeometrySolver(StrEnum):
+    POSELIB = "poselib"
+    OPENCV = "opencv"
+
+
+@dataclass
+class PoseFit:
+    T_b_from_a: np.ndarray  # (4, 4)
+    inliers: np.ndarray  # (M,) bool
+
+
+def _camera(K: np.ndarray, width: int, height: int) -> dict:
+    return {"model": "PINHOLE", "width": int(width), "height": int(height),
+            "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+
+
+def relative_pose(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 1.0) -> PoseFit | None:
+    """Relative pose from ``(M, 2)`` pixel matches, or None (fewer than 8 inliers, degenerate samples)."""
+    if len(pts_a) < 8:
+        return None
+    if solver is GeometrySolver.POSELIB:
+        import poselib
+
+        cam = _camera(K, *size)
+        pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, {"max_epipolar_error": threshold_px}, {})
+        inl = np.asarray(info["inliers"], bool)
+        if inl.sum() < 8:
+            return None
+        return PoseFit(se3_from_Rt(pose.R, pose.t / max(np.linalg.norm(pose.t), 1e-12)), inl)
+    for method in (cv2.USAC_MAGSAC, cv2.RANSAC):
+        try:  # OpenCV's 5-point solver can throw on degenerate samples
+            E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method, 0.999, threshold_px)
+        except cv2.error:
+            continue
+        if E is None or E.shape != (3, 3) or mask is None or int(mask.sum()) < 8:
+            continue
+        _, R, t, mask = cv2.recoverPose(E, pts_a, pts_b, K, mask=mask.copy())
+        inl = mask.reshape(-1) > 0
+        if inl.sum() >= 8:
+            return PoseFit(se3_from_Rt(R, t.reshape(3)), inl)
+    return None
+
+
+def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 2.0) -> PoseFit | None:
+    """``T_cam_from_ref`` of a camera seeing ``points_3d`` ``(M, 3)`` (reference frame) at ``pts`` ``(M, 2)``."""
+    if len(pts) < 6:
+        return None
+    if solver is GeometrySolver.POSELIB:
+        import poselib
+
+        pose, info = poselib.estimate_absolute_pose(pts, points_3d, _camera(K, *size),
+                                                    {"max_reproj_error": threshold_px}, {})
+        inl = np.asarray(info["inliers"], bool)
+        return PoseFit(se3_from_Rt(pose.R, pose.t), inl) if inl.sum() >= 6 else None
+    ok, rvec, tvec, idx = cv2.solvePnPRansac(points_3d, pts, K, None, reprojectionError=threshold_px,
+                                             iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or idx is None or len(idx) < 6:
+        return None
+    idx = idx.reshape(-1)
+    _, rvec, tvec = cv2.solvePnP(points_3d[idx], pts[idx], K, None, rvec, tvec, useExtrinsicGuess=True,
+                                 flags=cv2.SOLVEPNP_ITERATIVE)
+    inl = np.zeros(len(pts), bool)
+    inl[idx] = True
+    return PoseFit(se3_from_Rt(cv2.Rodrigues(rvec)[0], tvec.reshape(3)), inl)
+
+
+def rotation_from_homography(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray,
+                             threshold_px: float = 2.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """``R_b_from_a`` (3, 3) of a pure rotation (H ∝ K R K⁻¹, the nearest rotation) and the inlier mask."""
+    if len(pts_a) < 8:
+        return None
+    H, mask = cv2.findHomography(pts_a, pts_b, cv2.RANSAC, threshold_px)
+    if H is None:
+        return None
+    M = np.linalg.inv(K) @ H @ K
+    M /= np.cbrt(np.linalg.det(M))
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return R, mask.reshape(-1) > 0
+
+
+def rotation_compensated_parallax(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, R_b_from_a: np.ndarray):
+    """Pixel distances ``(M,)`` between b's points and a's points rotated into b (the parallax translation makes)."""
+    Hr = K @ R_b_from_a @ np.linalg.inv(K)
+    x = np.c_[pts_a, np.ones(len(pts_a))] @ Hr.T
+    return np.linalg.norm(x[:, :2] / x[:, 2:] - pts_b, axis=1)
+
+
+def triangulate(K: np.ndarray, T_b_from_a: np.ndarray, pts_a: np.ndarray, pts_b: np.ndarray,
+                min_angle_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``(M, 3)`` in frame a and the mask of those in front of both cameras with enough ray angle."""
+    X = cv2.triangulatePoints(K @ np.eye(4)[:3], K @ T_b_from_a[:3], pts_a.T, pts_b.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = (X[:3] / X[3:]).T
+    z_a = X[:, 2]
+    X_b = X @ T_b_from_a[:3, :3].T + T_b_from_a[:3, 3]
+    c_b = -T_b_from_a[:3, :3].T @ T_b_from_a[:3, 3]  # centre of b in frame a
+    ra, rb = X, X - c_b
+    cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+    ok = (np.isfinite(X).all(1) & (z_a > 0) & (X_b[:, 2] > 0)
+          & (cos < np.cos(np.deg2rad(min_angle_deg))))
+    return X, ok
