@@ -136,8 +136,8 @@ def test_identical_frames_are_an_error_not_a_trajectory(sequence, tmp_path, caps
     first = cv2.imread(str(sequence / "rgb" / sorted(os.listdir(sequence / "rgb"))[0]))
     seq = copy_with_images(sequence, tmp_path / "same", lambda k, img: first)
     out = tmp_path / "out"
-    rc, line = run_cli(capsys, "run", str(seq), "--frontend", "opencv", "--out", str(out), "--no-record",
-                       "--no-progress")
+    rc, line = run_cli(capsys, "run", str(seq), "--frontend", "opencv", "--keyframes", "all", "--out", str(out),
+                       "--no-record", "--no-progress")
     assert rc == 2
     assert line.startswith(f"vo run: error: {seq}: nothing could be estimated: all 7 windows were rejected")
     assert "are identical images (no motion)" in line
