@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import logging
 import os
 from pathlib import Path
-
-REPO_RECORDINGS = Path("recordings")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -111,134 +107,70 @@ def check_output_file(path: Path, option: str) -> None:
         raise ConfigError(f"{option} {path}: {parent} is not a writable folder")
 
 
+def frontend_options(args: argparse.Namespace):
+    """The :class:`vo.api.FrontendOptions` of the command line."""
+    from vo.api import FrontendOptions
+
+    return FrontendOptions(args.frontend, window=args.window, checkpoint=args.checkpoint,
+                           pose_source=args.pose_source, device=args.device, render=not args.no_record,
+                           features=args.features, geometry=args.geometry, max_features=args.max_features,
+                           refine=getattr(args, "refine", "none"))
+
+
 def build_estimator(args: argparse.Namespace):
     """The window estimator the options ask for, and a short name of the model for output names."""
-    est, name = _build_window_estimator(args)
-    if getattr(args, "refine", "none") == "ba":
-        from vo.frontend.bundle import BundleAdjustedEstimator
+    from vo.api import build_estimator as api_build_estimator
 
-        return BundleAdjustedEstimator(est), f"{name}-ba"
-    return est, name
-
-
-def _build_window_estimator(args: argparse.Namespace):
-    from vo.odometry import GroundTruthEstimator
-    from vo.opencv_frontend import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
-
-    if args.frontend == "oracle":
-        return GroundTruthEstimator(args.window or 8), "oracle"
-    if args.frontend == "opencv":
-        est = TrackWindowEstimator(args.window or 8, FeatureKind(args.features),
-                                   WindowConfig(solver=GeometrySolver(args.geometry)), max_features=args.max_features)
-        return est, f"opencv-{args.features}"
-    from models.checkpoint import load_model
-    from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
-    from vo.errors import ConfigError
-
-    path = args.checkpoint or DEFAULT_CHECKPOINT
-    model, _ = load_model(path, device=args.device)
-    if args.window is not None and args.window > model.cfg.max_images:
-        raise ConfigError(f"--window must be in 2…{model.cfg.max_images} for the model {path} "
-                          f"(its maximum window), got {args.window}")
-    render_every = 0 if args.no_record else 8
-    est = NetworkWindowEstimator(model, args.window, PoseSource(args.pose_source), device=args.device,
-                                 render_every=render_every)
-    return est, f"{Path(path).stem}-{args.pose_source}"
-
-
-def default_recording_path(sequence: str, model: str) -> Path:
-    """``recordings/<sequence>-<model>-<date-time>.rrd``, never an existing file."""
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = REPO_RECORDINGS / f"{sequence}-{model}-{stamp}.rrd"
-    k = 1
-    while path.exists():
-        path = REPO_RECORDINGS / f"{sequence}-{model}-{stamp}-{k}.rrd"
-        k += 1
-    return path
+    return api_build_estimator(frontend_options(args))
 
 
 def check_writable_dir(path: Path) -> None:
-    from vo.errors import OutputError
+    from vo.api import check_writable_dir as api_check_writable_dir
 
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise OutputError(f"{path}: cannot create the output folder ({e.strerror or e})") from None
-    if not os.access(path, os.W_OK):
-        raise OutputError(f"{path}: output folder is not writable")
+    api_check_writable_dir(path)
 
 
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from pipelines.compare import format_table
-    from vo.mcap_export import McapPoseWriter
+    from vo.api import run_vo
     from vo.metrics import Alignment
     from vo.odometry import KeyframePolicy, OdometryConfig, SigmaMode
     from vo.posegraph import GraphConfig
     from vo.readers import open_sequence
-    from vo.recording import Recorder
-    from vo.runner import partial_path, publish, run_sequence
 
     check_arguments(args)
     reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
                            start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort,
                            split=args.split, fov_deg=args.fov)
-    estimator, model_name = build_estimator(args)
-    out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
-    check_writable_dir(out_dir)  # fail before the run, not after it
-    rrd = None if args.no_record else (args.save or default_recording_path(reader.name, model_name))
+    frontend = frontend_options(args)
     config = OdometryConfig(
         window_stride=args.window_stride,
-        keyframes=KeyframePolicy(args.keyframes or ("tracks" if args.frontend == "opencv" else "all")),
+        keyframes=KeyframePolicy(args.keyframes) if args.keyframes else frontend.default_keyframes,
         min_parallax_px=args.min_parallax,
         sigma_mode=SigmaMode(args.sigma_mode),
         rotation_sigma_deg=args.rotation_sigma_deg,
         translation_sigma_rel=args.translation_sigma_rel,
         graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None, use_sim3=args.sim3),
     )
-    # The recording and the MCAP file are written beside their final names and moved there on success.
-    rrd_partial = None if rrd is None else partial_path(rrd)
-    mcap_partial = None if args.mcap is None else partial_path(args.mcap)
-    recorder = Recorder(rrd_partial, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
-                        spawn=args.spawn, enabled=not args.no_record)
-    mcap = McapPoseWriter(mcap_partial) if args.mcap else None
     bar = None if args.no_progress else tqdm(total=len(reader), unit="frame", desc=f"vo run {reader.name}")
-    ok = False
     try:
-        result = run_sequence(reader, estimator, out_dir, config, recorder=recorder, mcap=mcap,
-                              alignment=Alignment(args.align), progress=bar)
-        ok = True
+        run = run_vo(reader, frontend, odometry=config, out_dir=args.out, record=not args.no_record,
+                     recording=args.save, connect=args.connect, spawn=args.spawn, mcap=args.mcap,
+                     export_colmap=args.export_colmap, export_nerfstudio=args.export_nerfstudio,
+                     alignment=Alignment(args.align), progress=bar)
     finally:
         if bar is not None:
             bar.close()
-        recorder.close()
-        if mcap is not None:
-            mcap.close()
-        for partial, final in ((rrd_partial, rrd), (mcap_partial, args.mcap)):
-            if partial is None or not partial.exists():
-                continue
-            if ok:
-                publish(partial, final)
-            else:
-                logging.getLogger("vo.runner").warning("this run's partial output: %s", partial)
-    s = result.summary
+    s, out_dir = run.summary, run.out_dir
     print(f"{reader.name}: {s['frames']} frames, {s['windows']} windows, {s['frames_per_s']:.1f} frames/s "
-          f"({model_name})")
+          f"({run.model_name})")
     print(f"trajectory: {out_dir / 'trajectory.tum'}  {out_dir / 'trajectory.kitti'}  summary: {out_dir / 'summary.json'}")
-    if rrd is not None:
-        print(f"recording: {rrd}  (open with: rerun {rrd})")
-    if args.mcap:
-        print(f"mcap: {args.mcap}")
-    from vo.export.poses import write_run_exports
-
-    for what, path in write_run_exports(result, reader, args.export_colmap, args.export_nerfstudio).items():
+    if run.recording is not None:
+        print(f"recording: {run.recording}  (open with: rerun {run.recording})")
+    for what, path in run.outputs.items():
         print(f"{what}: {path}")
-    if result.comparison is not None:
-        from vo.plots import plot_trajectory_comparison
-
-        print(format_table(result.comparison.to_dict()))
-        png = out_dir / "comparison.png"
-        plot_trajectory_comparison(result.comparison, partial_path(png), title=f"{reader.name} ({model_name})")
-        publish(partial_path(png), png)
+    if run.comparison is not None:
+        print(format_table(run.comparison.to_dict()))
     return 0

@@ -1,0 +1,228 @@
+"""The main job as a Python API: open a sequence, run VO with a chosen front-end, get the trajectory, the summary
+and the recording. ``vo run`` is a thin command-line caller of :func:`run_vo`.
+
+Example::
+
+    from vo.api import FrontendOptions, open_sequence, run_vo
+
+    seq = open_sequence("data/new_tsukuba")                    # any format `vo run` reads
+    run = run_vo(seq, FrontendOptions("opencv"), out_dir="runs/tsukuba", record=False)
+    run.trajectory.T_world_from_cam                            # (M, 4, 4) camera-to-world, OpenCV axes
+    run.summary["metrics"]["ate"]["rmse"]                      # with ground truth
+    run.recording                                              # the .rrd path (None with record=False)
+
+``run_vo`` writes what ``vo run`` writes into ``out_dir`` (trajectory files, ``summary.json``, ``frames.json``,
+``graph.g2o``, ``comparison.png`` with ground truth) and the recording; the recording, the MCAP file and the
+comparison are written beside their final names and moved into place when the run succeeds.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import os
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from vo.errors import ConfigError, OutputError
+from vo.metrics import Alignment, TrajectoryComparison
+from vo.odometry import KeyframePolicy, OdometryConfig, Trajectory, WindowEstimator
+from vo.readers import SequenceReader, open_sequence
+
+__all__ = ["Frontend", "FrontendOptions", "VORun", "build_estimator", "open_sequence", "run_vo"]
+
+log = logging.getLogger(__name__)
+
+RECORDINGS = Path("recordings")
+
+
+class Frontend(StrEnum):
+    NETWORK = "network"  # the Camera Ray Token network (shipped checkpoint by default)
+    OPENCV = "opencv"  # the classical feature-track front-end
+    ORACLE = "oracle"  # ground-truth window poses (needs ground truth)
+
+
+@dataclass(frozen=True)
+class FrontendOptions:
+    """Which window estimator, and its settings. ``window``: frames per window (default the model's maximum,
+    8). Network: ``checkpoint`` (default the shipped one), ``pose_source`` (``head`` | ``classical``),
+    ``device``, ``render`` (render-head views for the recording). Classical: ``features`` (``klt`` | ``orb`` |
+    ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``. Any: ``refine``
+    (``none`` | ``ba``: local bundle adjustment of each window)."""
+
+    kind: Frontend | str = Frontend.NETWORK
+    window: int | None = None
+    checkpoint: Path | str | None = None
+    pose_source: str = "head"
+    device: str = "cpu"
+    render: bool = True
+    features: str = "klt"
+    geometry: str = "poselib"
+    max_features: int = 2000
+    refine: str = "none"
+
+    def __post_init__(self):
+        try:
+            object.__setattr__(self, "kind", Frontend(self.kind))
+        except ValueError:
+            raise ConfigError(f"unknown front-end {self.kind!r} (choose from "
+                              f"{', '.join(f.value for f in Frontend)})") from None
+
+    @property
+    def default_keyframes(self) -> KeyframePolicy:
+        """The classical front-end picks keyframes by its own tracks; the others take every frame."""
+        return KeyframePolicy.TRACKS if self.kind is Frontend.OPENCV else KeyframePolicy.ALL
+
+
+def build_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
+    """The window estimator ``options`` ask for, and a short name of the model for output names."""
+    est, name = _window_estimator(options)
+    if options.refine == "ba":
+        from vo.frontend.bundle import BundleAdjustedEstimator
+
+        return BundleAdjustedEstimator(est), f"{name}-ba"
+    if options.refine != "none":
+        raise ConfigError(f"refine must be 'none' or 'ba', got {options.refine!r}")
+    return est, name
+
+
+def _window_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
+    from vo.odometry import GroundTruthEstimator
+    from vo.opencv_frontend import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
+
+    if options.kind is Frontend.ORACLE:
+        return GroundTruthEstimator(options.window or 8), "oracle"
+    if options.kind is Frontend.OPENCV:
+        est = TrackWindowEstimator(options.window or 8, FeatureKind(options.features),
+                                   WindowConfig(solver=GeometrySolver(options.geometry)),
+                                   max_features=options.max_features)
+        return est, f"opencv-{options.features}"
+    from models.checkpoint import load_model
+    from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
+
+    path = Path(options.checkpoint) if options.checkpoint is not None else DEFAULT_CHECKPOINT
+    model, _ = load_model(path, device=options.device)
+    if options.window is not None and options.window > model.cfg.max_images:
+        raise ConfigError(f"--window must be in 2…{model.cfg.max_images} for the model {path} "
+                          f"(its maximum window), got {options.window}")
+    est = NetworkWindowEstimator(model, options.window, PoseSource(options.pose_source), device=options.device,
+                                 render_every=8 if options.render else 0)
+    return est, f"{path.stem}-{options.pose_source}"
+
+
+@dataclass
+class VORun:
+    """What a run gives back. ``trajectory``: one pose per input frame (``T_world_from_cam`` (M, 4, 4),
+    ``frame_indices``, ``timestamps``); ``summary``: as ``summary.json``; ``comparison``: ATE / RPE against the
+    ground truth (None without); ``recording``: the .rrd file (None when not recorded to a file); ``outputs``:
+    {what: path} of every file written besides the trajectory."""
+
+    sequence: SequenceReader
+    model_name: str
+    trajectory: Trajectory
+    summary: dict[str, Any]
+    comparison: TrajectoryComparison | None
+    out_dir: Path
+    recording: Path | None
+    outputs: dict[str, Path] = field(default_factory=dict)
+    result: Any = None  # the vo.runner.RunResult (pose graph included)
+
+
+def default_recording_path(sequence: str, model: str) -> Path:
+    """``recordings/<sequence>-<model>-<date-time>.rrd``, never an existing file."""
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = RECORDINGS / f"{sequence}-{model}-{stamp}.rrd"
+    k = 1
+    while path.exists():
+        path = RECORDINGS / f"{sequence}-{model}-{stamp}-{k}.rrd"
+        k += 1
+    return path
+
+
+def check_writable_dir(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create the output folder ({e.strerror or e})") from None
+    if not os.access(path, os.W_OK):
+        raise OutputError(f"{path}: output folder is not writable")
+
+
+def run_vo(
+    sequence: SequenceReader | str | Path,
+    frontend: FrontendOptions | Frontend | str = Frontend.NETWORK,
+    *,
+    odometry: OdometryConfig | None = None,
+    out_dir: str | Path | None = None,
+    record: bool = True,
+    recording: str | Path | None = None,
+    connect: str | None = None,
+    spawn: bool = False,
+    mcap: str | Path | None = None,
+    export_colmap: str | Path | None = None,
+    export_nerfstudio: str | Path | None = None,
+    alignment: Alignment | str = Alignment.SIM3,
+    progress=None,
+) -> VORun:
+    """Run VO over ``sequence`` (a reader from :func:`open_sequence`, or a path opened with its defaults).
+
+    ``frontend``: :class:`FrontendOptions` or a front-end name. ``odometry``: window, keyframe and back-end
+    settings (default: :class:`~vo.odometry.OdometryConfig` with the front-end's keyframe policy). ``out_dir``:
+    default ``runs/<sequence>-<model>``. ``record``/``recording``: the Rerun recording and its path (default
+    ``recordings/<sequence>-<model>-<date-time>.rrd``); ``connect`` (a viewer URL, ``""`` for the default) and
+    ``spawn`` also stream it to a viewer. ``mcap``: also export the poses as foxglove MCAP. ``export_colmap`` (a folder)
+    and ``export_nerfstudio`` (a transforms.json): exports of the trajectory. ``alignment``: of the comparison
+    with ground truth. ``progress``: anything with ``update(n)`` (a tqdm bar), called per frame.
+    """
+    from vo.export.poses import write_run_exports
+    from vo.mcap_export import McapPoseWriter
+    from vo.recording import Recorder
+    from vo.runner import partial_path, publish, run_sequence
+
+    reader = sequence if isinstance(sequence, SequenceReader) else open_sequence(sequence)
+    options = frontend if isinstance(frontend, FrontendOptions) else FrontendOptions(frontend)
+    if not record and options.render and options.kind is Frontend.NETWORK:
+        options = replace(options, render=False)  # render-head views only feed the recording
+    estimator, model_name = build_estimator(options)
+    odometry = odometry or OdometryConfig(keyframes=options.default_keyframes)
+    out_dir = Path(out_dir) if out_dir is not None else Path("runs") / f"{reader.name}-{model_name}"
+    check_writable_dir(out_dir)  # fail before the run, not after it
+    rrd = None if not record else Path(recording) if recording is not None else default_recording_path(
+        reader.name, model_name)
+    mcap = None if mcap is None else Path(mcap)
+    # The recording and the MCAP file are written beside their final names and moved there on success.
+    rrd_partial = None if rrd is None else partial_path(rrd)
+    mcap_partial = None if mcap is None else partial_path(mcap)
+    recorder = Recorder(rrd_partial, recording_name=f"{reader.name} · {model_name}", connect=connect,
+                        spawn=spawn, enabled=record)
+    mcap_writer = McapPoseWriter(mcap_partial) if mcap is not None else None
+    ok = False
+    try:
+        result = run_sequence(reader, estimator, out_dir, odometry, recorder=recorder, mcap=mcap_writer,
+                              alignment=Alignment(alignment), progress=progress)
+        ok = True
+    finally:
+        recorder.close()
+        if mcap_writer is not None:
+            mcap_writer.close()
+        for partial, final in ((rrd_partial, rrd), (mcap_partial, mcap)):
+            if partial is None or not partial.exists():
+                continue
+            if ok:
+                publish(partial, final)
+            else:
+                log.warning("this run's partial output: %s", partial)
+    outputs = write_run_exports(result, reader, export_colmap, export_nerfstudio)
+    if mcap is not None:
+        outputs["mcap"] = mcap
+    if result.comparison is not None:
+        from vo.plots import plot_trajectory_comparison
+
+        png = out_dir / "comparison.png"
+        plot_trajectory_comparison(result.comparison, partial_path(png), title=f"{reader.name} ({model_name})")
+        publish(partial_path(png), png)
+        outputs["comparison"] = png
+    return VORun(reader, model_name, result.trajectory, result.summary, result.comparison, out_dir, rrd, outputs,
+                 result)
