@@ -248,3 +248,42 @@ def test_export_bad_inputs(tmp_path, run):
 
         compare_graph(Namespace(est=tmp_path / "graph.g2o", gt=run["seq"] / "groundtruth.txt", format_gt=None,
                                 max_diff=0.02, worst=3, sort="rotation", json=None))
+
+
+def test_landmarks_triangulation_and_distortion(rng):
+    import cv2
+
+    from vo.export.landmarks import distort_observations, triangulate_dlt
+
+    K = np.array([[300.0, 0, 160], [0, 310.0, 120], [0, 0, 1]])
+    T = random_poses(rng, 4)
+    X = T[0, :3, :3] @ np.array([0.2, -0.1, 4.0]) + T[0, :3, 3]
+    P = np.stack([K @ se3_inverse(Ti)[:3] for Ti in T])
+    x = P @ np.append(X, 1.0)
+    np.testing.assert_allclose(triangulate_dlt(P, x[:, :2] / x[:, 2:]), X, atol=1e-9)
+    dist = (0.05, -0.02, 0.001, 0.002)
+    uv = np.array([[10.0, 20.0], [160.0, 120.0], [300.0, 200.0]])
+    lm = distort_observations(Landmarks(np.zeros((1, 3)), np.zeros((1, 3), np.uint8),
+                                        np.column_stack([np.zeros(3), np.zeros(3), uv])), K, dist)
+    back = cv2.undistortPoints(lm.observations[:, 2:4].reshape(-1, 1, 2), K, np.array(dist), P=K).reshape(-1, 2)
+    np.testing.assert_allclose(back, uv, atol=1e-3)
+    np.testing.assert_allclose(lm.observations[1, 2:4], [160.0, 120.0], atol=1e-9)  # the centre stays
+
+
+def test_classical_front_end_landmarks_in_points3d(tmp_path):
+    """The classical front-end's tracks become COLMAP points whose reprojection agrees with the exported cameras."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from vo.api import FrontendOptions, run_vo
+
+    cfg = SynthConfig(scene=SceneKind.TRAJECTORY, frames=30, width=320, height=240, seed=3)
+    seq = write_tum_layout(generate_sequence(cfg), tmp_path / "s")
+    run = run_vo(seq, FrontendOptions("opencv"), out_dir=tmp_path / "o", record=False,
+                 export_colmap=tmp_path / "c")
+    assert run.outputs["landmarks"] == tmp_path / "o" / "landmarks.npz"
+    rec = pycolmap.Reconstruction(str(tmp_path / "c" / "sparse" / "0"))
+    assert rec.num_images() == 30 and rec.num_points3D() > 100 and rec.compute_mean_track_length() > 3
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1.0  # px, at 320x240
+    assert vo_main(["export-poses", str(tmp_path / "o"), "--to", "colmap"]) == 0  # from the run folder alone
+    again = pycolmap.Reconstruction(str(tmp_path / "o" / "colmap" / "sparse" / "0"))
+    assert again.num_points3D() == rec.num_points3D()

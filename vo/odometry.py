@@ -45,6 +45,18 @@ class WindowQuality(StrEnum):
 
 
 @dataclass
+class WindowLandmarks:
+    """Points a front-end triangulated in a window (for exports): ``ids`` (L,) track ids, the same in every
+    window that sees the track; ``points_win`` (L, 3) in the window frame; ``colors`` (L, 3) uint8 RGB;
+    ``observations`` {frame index: (ids (O,), pixels (O, 2))} of those tracks in the window's frames."""
+
+    ids: np.ndarray
+    points_win: np.ndarray
+    colors: np.ndarray
+    observations: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+@dataclass
 class WindowEstimate:
     """Poses of a window's frames in a window frame of arbitrary scale (and optional extras for recordings).
 
@@ -62,6 +74,7 @@ class WindowEstimate:
     quality: WindowQuality = WindowQuality.OK
     warnings: list[str] = field(default_factory=list)
     refine: dict[str, float] = field(default_factory=dict)  # a refinement's before/after figures (--refine ba)
+    landmarks: WindowLandmarks | None = None  # the front-end's triangulated points, when it has them
 
 
 class WindowEstimator(Protocol):

@@ -42,6 +42,8 @@ class RunResult:
     out_dir: Path
     edges: list[tuple[int, int]] = field(default_factory=list)
     graph: Any = None  # the final vo.posegraph.PoseGraph (measurements and solution, for graph.g2o)
+    # (frame indices, T_win_from_cam (N, 4, 4), WindowLandmarks) of every window whose front-end triangulated
+    landmarks: list = field(default_factory=list)
 
 
 class _RunHooks:
@@ -56,6 +58,7 @@ class _RunHooks:
         self.logged_frames: set[int] = set()
         self.record_s = 0.0
         self.output_s = 0.0
+        self.landmarks: list = []
 
     def remember(self, frame: Frame) -> None:
         if self.recorder is not None and self.recorder.enabled:
@@ -63,6 +66,8 @@ class _RunHooks:
 
     def __call__(self, odo: VisualOdometry, est: WindowEstimate) -> None:
         t0 = time.perf_counter()
+        if est.landmarks is not None:
+            self.landmarks.append((list(est.frame_indices), np.array(est.T_win_from_cam), est.landmarks))
         traj = odo.trajectory(odo.posed_prefix(), start=self.writer.count)  # only the frames not written yet
         for k in range(len(traj.frame_indices)):
             self.writer.append(float(traj.timestamps[k]), traj.T_world_from_cam[k])
@@ -292,4 +297,4 @@ def run_sequence(
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
     for p in (writer.tum_path, writer.kitti_path):
         p.unlink(missing_ok=True)
-    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges(), odo.graph)
+    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges(), odo.graph, hooks.landmarks)

@@ -13,6 +13,8 @@ from vo.export.colmap import Landmarks, write_colmap_model
 from vo.export.nerfstudio import write_transforms_json
 from vo.export.runinfo import RunFrames, read_run_frames, require_image_files
 
+LANDMARKS_FILE = "landmarks.npz"
+
 
 class ExportTarget(StrEnum):
     COLMAP = "colmap"  # a COLMAP project folder: sparse/0/*.txt (+ images/ link)
@@ -38,7 +40,8 @@ def export_poses(frames: RunFrames, T_world_from_cam: np.ndarray, target: Export
 
 
 def export_run_dir(run_dir: str | Path, target: ExportTarget | str, dest: str | Path | None = None) -> Path:
-    """Export the trajectory of a ``vo run`` output folder (``trajectory.tum`` + ``frames.json``)."""
+    """Export the trajectory of a ``vo run`` output folder (``trajectory.tum`` + ``frames.json``, and the
+    front-end's landmarks from ``landmarks.npz`` when the run has them)."""
     from vo.trajio import read_tum
 
     run_dir = Path(run_dir)
@@ -48,12 +51,18 @@ def export_run_dir(run_dir: str | Path, target: ExportTarget | str, dest: str | 
     if len(T) != len(frames.frame_indices):
         raise InputError(f"has {len(T)} poses but frames.json lists {len(frames.frame_indices)} frames "
                          "(an interrupted run?)", run_dir / "trajectory.tum")
-    return export_poses(frames, T, target, dest or default_destination(run_dir, target))
+    landmarks = None
+    if target is ExportTarget.COLMAP and (run_dir / LANDMARKS_FILE).is_file():
+        from vo.export.landmarks import read_landmarks
+
+        landmarks = read_landmarks(run_dir / LANDMARKS_FILE)
+    return export_poses(frames, T, target, dest or default_destination(run_dir, target), landmarks)
 
 
 def write_run_exports(result, reader, colmap: str | Path | None = None,
                       nerfstudio: str | Path | None = None) -> dict[str, Path]:
-    """After a run: ``frames.json`` and ``graph.g2o`` in its folder, and the exports asked for.
+    """After a run: ``frames.json``, ``graph.g2o`` and (when the front-end triangulated) ``landmarks.npz`` in its
+    folder, and the exports asked for.
 
     ``result`` is the :class:`vo.runner.RunResult` of ``reader``; returns {what: path written}.
     """
@@ -66,8 +75,16 @@ def write_run_exports(result, reader, colmap: str | Path | None = None,
     if result.graph is not None:
         written["graph"] = write_g2o(Path(result.out_dir) / "graph.g2o", result.graph.measurements(),
                                      result.graph.estimate())
+    from vo.export.landmarks import distort_observations, merge_window_landmarks, write_landmarks
+
+    poses = dict(zip(traj.frame_indices.tolist(), traj.T_world_from_cam, strict=True))
+    landmarks = merge_window_landmarks(getattr(result, "landmarks", []), poses, reader.intrinsics.K)
+    if landmarks is not None and reader.undistorted:  # tracked on undistorted frames; exported: the files
+        landmarks = distort_observations(landmarks, reader.intrinsics.K, reader.source_intrinsics.distortion)
+    if landmarks is not None:
+        written["landmarks"] = write_landmarks(Path(result.out_dir) / LANDMARKS_FILE, landmarks)
     if colmap is not None:
-        written["colmap"] = export_poses(frames, traj.T_world_from_cam, ExportTarget.COLMAP, colmap)
+        written["colmap"] = export_poses(frames, traj.T_world_from_cam, ExportTarget.COLMAP, colmap, landmarks)
     if nerfstudio is not None:
         written["nerfstudio"] = export_poses(frames, traj.T_world_from_cam, ExportTarget.NERFSTUDIO, nerfstudio)
     return written

@@ -30,7 +30,7 @@ from vo.frontend.geometry import (
 )
 from vo.frontend.tracks import FeatureKind, TrackerConfig, make_tracker
 from vo.geometry import se3_from_Rt, se3_inverse
-from vo.odometry import WindowEstimate, WindowQuality
+from vo.odometry import WindowEstimate, WindowLandmarks, WindowQuality
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,24 @@ class TrackWindowEstimator:
             log.info(warnings[-1])
             _fill_missing(T_cam_from_win)
         T_win_from_cam = np.stack([se3_inverse(T) for T in T_cam_from_win])
-        return WindowEstimate(ids, T_win_from_cam, warnings=warnings)
+        return WindowEstimate(ids, T_win_from_cam, warnings=warnings,
+                              landmarks=self._landmarks(frames, point_ids, points))
+
+    def _landmarks(self, frames: list[Frame], point_ids: np.ndarray, points: np.ndarray) -> WindowLandmarks:
+        """The window's triangulated tracks (window frame = frame 0's camera), their colours in frame 0 and
+        their observations in every frame of the window."""
+        tid, pts = self.tracks.observations(frames[0].index)
+        _, kp, kt = np.intersect1d(point_ids, tid, assume_unique=True, return_indices=True)
+        image = frames[0].image
+        uv = np.clip(np.rint(pts[kt]).astype(int), 0, [image.shape[1] - 1, image.shape[0] - 1])
+        colors = image[uv[:, 1], uv[:, 0]].reshape(-1, 3).astype(np.uint8) if image.ndim == 3 else \
+            np.repeat(image[uv[:, 1], uv[:, 0]][:, None], 3, axis=1).astype(np.uint8)
+        observations = {}
+        for f in frames:
+            ids_f, pts_f = self.tracks.observations(f.index)
+            _, a, b = np.intersect1d(ids_f, point_ids[kp], assume_unique=True, return_indices=True)
+            observations[f.index] = (ids_f[a], pts_f[a])
+        return WindowLandmarks(point_ids[kp], points[kp], colors, observations)
 
     def _pnp(self, index: int, points: np.ndarray, point_ids: np.ndarray, K: np.ndarray, size) -> np.ndarray | None:
         tid, pts = self.tracks.observations(index)
