@@ -45,6 +45,18 @@ class WindowQuality(StrEnum):
 
 
 @dataclass
+class WindowLandmarks:
+    """Points a front-end triangulated in a window (for exports): ``ids`` (L,) track ids, the same in every
+    window that sees the track; ``points_win`` (L, 3) in the window frame; ``colors`` (L, 3) uint8 RGB;
+    ``observations`` {frame index: (ids (O,), pixels (O, 2))} of those tracks in the window's frames."""
+
+    ids: np.ndarray
+    points_win: np.ndarray
+    colors: np.ndarray
+    observations: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+@dataclass
 class WindowEstimate:
     """Poses of a window's frames in a window frame of arbitrary scale (and optional extras for recordings).
 
@@ -61,6 +73,8 @@ class WindowEstimate:
     timings: dict[str, float] = field(default_factory=dict)
     quality: WindowQuality = WindowQuality.OK
     warnings: list[str] = field(default_factory=list)
+    refine: dict[str, float] = field(default_factory=dict)  # a refinement's before/after figures (--refine ba)
+    landmarks: WindowLandmarks | None = None  # the front-end's triangulated points, when it has them
 
 
 class WindowEstimator(Protocol):
@@ -86,6 +100,7 @@ class GroundTruthEstimator:
 class KeyframePolicy(StrEnum):
     ALL = "all"
     PARALLAX = "parallax"
+    TRACKS = "tracks"  # the estimator's own decision from its feature tracks (parallax and track survival)
 
 
 class SigmaMode(StrEnum):
@@ -167,6 +182,9 @@ class VisualOdometry:
         self.frames_seen.append((frame.index, frame.timestamp))
         self._last_frame = frame
         t0 = time.perf_counter()
+        observe = getattr(self.estimator, "observe", None)
+        if observe is not None:  # estimators that track features see every frame once, keyframe or not
+            observe(frame)
         is_kf = self._is_keyframe(frame)
         if is_kf:
             self._thumbs[frame.index] = thumb
@@ -205,6 +223,10 @@ class VisualOdometry:
     def _is_keyframe(self, frame: Frame) -> bool:
         if self.cfg.keyframes is KeyframePolicy.ALL:
             return True
+        if self.cfg.keyframes is KeyframePolicy.TRACKS:
+            if not hasattr(self.estimator, "is_keyframe"):
+                raise InputError("keyframes by tracks need a front-end that tracks features (--frontend opencv)")
+            return bool(self.estimator.is_keyframe(frame))
         gray = _small_gray(frame.image)
         if self._last_kf_gray is None or self._frames_since_kf + 1 >= self.cfg.max_frame_gap:
             self._last_kf_gray, self._frames_since_kf = gray, 0

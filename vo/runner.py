@@ -41,6 +41,9 @@ class RunResult:
     summary: dict[str, Any]
     out_dir: Path
     edges: list[tuple[int, int]] = field(default_factory=list)
+    graph: Any = None  # the final vo.posegraph.PoseGraph (measurements and solution, for graph.g2o)
+    # (frame indices, T_win_from_cam (N, 4, 4), WindowLandmarks) of every window whose front-end triangulated
+    landmarks: list = field(default_factory=list)
 
 
 class _RunHooks:
@@ -55,6 +58,7 @@ class _RunHooks:
         self.logged_frames: set[int] = set()
         self.record_s = 0.0
         self.output_s = 0.0
+        self.landmarks: list = []
 
     def remember(self, frame: Frame) -> None:
         if self.recorder is not None and self.recorder.enabled:
@@ -62,6 +66,8 @@ class _RunHooks:
 
     def __call__(self, odo: VisualOdometry, est: WindowEstimate) -> None:
         t0 = time.perf_counter()
+        if est.landmarks is not None:
+            self.landmarks.append((list(est.frame_indices), np.array(est.T_win_from_cam), est.landmarks))
         traj = odo.trajectory(odo.posed_prefix(), start=self.writer.count)  # only the frames not written yet
         for k in range(len(traj.frame_indices)):
             self.writer.append(float(traj.timestamps[k]), traj.T_world_from_cam[k])
@@ -103,6 +109,8 @@ class _RunHooks:
         for name, image in est.renders.items():
             rec.log_render(name, image)
         rec.log_scalars({f"timing/{k}_ms": 1000.0 * v for k, v in est.timings.items()})
+        if est.refine:
+            rec.log_scalars({f"refine/{k}": v for k, v in est.refine.items()})
         for w in odo.warnings[len(getattr(self, "_warned", [])):]:
             rec.log_warning(w)
         self._warned = list(odo.warnings)
@@ -118,6 +126,7 @@ def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict
     gt_aligned = _aligned_ground_truth(traj, ground_truth)
     if gt_aligned is None:
         return
+    _record_edge_errors(rec, odo, ground_truth)
     ok = ~np.isnan(gt_aligned[:, 0, 0])
     rec.log_trajectory("gt", gt_aligned[ok, :3, 3], traj.frame_indices[ok])
     for k in np.flatnonzero(ok):
@@ -127,6 +136,22 @@ def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict
             "errors/translation_m": float(np.linalg.norm(T[:3, 3] - G[:3, 3])),
             "errors/rotation_deg": float(geodesic_angle_deg(T[:3, :3], G[:3, :3])),
         })
+
+
+def _record_edge_errors(rec, odo: VisualOdometry, ground_truth: dict[int, np.ndarray]) -> None:
+    from vo.graph_errors import edge_errors, scale_to_estimate
+
+    estimate = odo.estimate
+    try:
+        errors = edge_errors([m[:3] for m in odo.graph.measurements()], ground_truth,
+                             scale_to_estimate(estimate, ground_truth))
+    except InputError as e:
+        log.info("no per-edge errors in the recording: %s", e)
+        return
+    if len(errors.edges):
+        rec.log_edge_errors({i: T[:3, 3] for i, T in estimate.items()}, [tuple(e) for e in errors.edges],
+                            errors.rotation_deg,
+                            errors.translation_pct, errors.severity())
 
 
 def _aligned_ground_truth(traj: Trajectory, ground_truth: dict[int, np.ndarray]) -> np.ndarray | None:
@@ -262,6 +287,8 @@ def run_sequence(
         "degenerate_frames": dict(odo.degenerate_frames),
         "warnings": odo.warnings + list(getattr(estimator, "warnings", [])),
     }
+    if hasattr(estimator, "summary") and callable(estimator.summary):  # a refinement's before/after figures
+        summary["refine"] = estimator.summary()
     if comparison is not None:
         summary["metrics"] = comparison.to_dict()
     # Final files last, each by an atomic rename: until here an earlier run's files are untouched.
@@ -270,4 +297,4 @@ def run_sequence(
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
     for p in (writer.tum_path, writer.kitti_path):
         p.unlink(missing_ok=True)
-    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges())
+    return RunResult(traj, comparison, summary, out_dir, odo.graph.edges(), odo.graph, hooks.landmarks)
