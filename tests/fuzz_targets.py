@@ -128,6 +128,7 @@ class Target:
 
     strategy: st.SearchStrategy
     check: Callable[[Path, Any], None]
+    valid: Any  # an example that must parse: the strategies mutate it
     setup: Callable[[Path], None] = lambda workdir: None
 
 
@@ -144,7 +145,7 @@ EUROC_GT_VALID = ("#t,px,py,pz,qw,qx,qy,qz,vx,vy,vz\n1000000000,0,0,0,1,0,0,0,0,
 SENSOR_VALID = ("camera_model: pinhole\nintrinsics: [20, 20, 12, 9]\nresolution: [24, 18]\n"
                 "distortion_model: radial-tangential\ndistortion_coefficients: [0.01, 0, 0, 0]\n"
                 "T_BS:\n  rows: 4\n  cols: 4\n  data: [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n")
-INTRINSICS_VALID = {"fx": 20.0, "fy": 20.0, "cx": 12.0, "cy": 9.0, "width": W, "height": H, "distortion": [0.01, 0]}
+INTRINSICS_VALID = {"fx": 20.0, "fy": 20.0, "cx": 12.0, "cy": 9.0, "width": W, "height": H, "distortion": [0.01, 0, 0, 0]}
 NERF_VALID = {"camera_angle_x": 0.9, "w": W, "h": H,
               "frames": [{"file_path": f"images/{i}.png", "transform_matrix":
                           [[1, 0, 0, 0.1 * i], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]} for i in range(3)]}
@@ -321,8 +322,10 @@ def _mcap_check(workdir: Path, example: tuple[str, list[str], str | None]) -> No
     _open_and_read(path)
 
 
-MCAP_FILE_VALID = _mcap_bytes("foxglove.CompressedImage", [json.dumps(MCAP_VALID["foxglove.CompressedImage"])] * 2,
-                              json.dumps(MCAP_VALID["foxglove.CameraCalibration"]))
+MCAP_FILE_VALID = _mcap_bytes(
+    "foxglove.CompressedImage",
+    [json.dumps({**MCAP_VALID["foxglove.CompressedImage"], "timestamp": {"sec": 1, "nsec": k}}) for k in range(2)],
+    json.dumps(MCAP_VALID["foxglove.CameraCalibration"]))
 
 
 def _mcap_file_check(workdir: Path, data: bytes) -> None:
@@ -401,26 +404,32 @@ def _targets() -> dict[str, Target]:
     compare_opts = st.lists(st.sampled_from(["--align=se3", "--align=none", "--align=scale", "--delta-unit=m",
                                              "--delta=2", "--max-diff=10", "--format-est=kitti",
                                              "--format-gt=tum"]), max_size=2, unique=True)
+    tum_rgb = "1.0 rgb/0.png\n1.1 rgb/1.png\n1.2 rgb/2.png\n"
+    mcap_valid = ("foxglove.CompressedImage", [json.dumps(MCAP_VALID["foxglove.CompressedImage"])],
+                  json.dumps(MCAP_VALID["foxglove.CameraCalibration"]))
     return {
-        "tum_trajectory": Target(text_of(8, TUM_VALID), _traj(read_tum)),
-        "kitti_trajectory": Target(text_of(12, KITTI_VALID), _traj(read_kitti)),
-        "trajectory_autodetect": Target(traj, _traj(read_trajectory)),
-        "compare_inputs": Target(st.tuples(traj, traj, compare_opts), _compare_check),
-        "tum_sequence": Target(st.tuples(text_of(2, "1.0 rgb/0.png\n1.1 rgb/1.png\n1.2 rgb/2.png\n"),
-                                         text_of(8, TUM_VALID)), _tum_check, _tum_setup),
+        "tum_trajectory": Target(text_of(8, TUM_VALID), _traj(read_tum), TUM_VALID),
+        "kitti_trajectory": Target(text_of(12, KITTI_VALID), _traj(read_kitti), KITTI_VALID),
+        "trajectory_autodetect": Target(traj, _traj(read_trajectory), KITTI_VALID),
+        "compare_inputs": Target(st.tuples(traj, traj, compare_opts), _compare_check, (TUM_VALID, TUM_VALID, [])),
+        "tum_sequence": Target(st.tuples(text_of(2, tum_rgb), text_of(8, TUM_VALID)), _tum_check,
+                               (tum_rgb, TUM_VALID), _tum_setup),
         "kitti_sequence": Target(st.tuples(text_of(13, CALIB_VALID), text_of(1, TIMES_VALID),
-                                           text_of(12, KITTI_VALID)), _kitti_check, _kitti_setup),
+                                           text_of(12, KITTI_VALID)), _kitti_check,
+                                 (CALIB_VALID, TIMES_VALID, KITTI_VALID), _kitti_setup),
         "euroc_sequence": Target(st.tuples(text_of(2, EUROC_CSV_VALID), st.one_of(mutated(SENSOR_VALID), lines(2)),
-                                           text_of(11, EUROC_GT_VALID)), _euroc_check, _euroc_setup),
+                                           text_of(11, EUROC_GT_VALID)), _euroc_check,
+                                 (EUROC_CSV_VALID, SENSOR_VALID, EUROC_GT_VALID), _euroc_setup),
         "intrinsics_file": Target(st.tuples(st.sampled_from([".json", ".yaml"]), json_like(INTRINSICS_VALID)),
-                                  _intrinsics_check),
-        "transforms_json": Target(json_like(NERF_VALID), _nerf_check, _nerf_setup),
-        "tsukuba_poses": Target(text_of(12, TSUKUBA_VALID), _tsukuba_check),
-        "sevenscenes_pose": Target(text_of(4, POSE_VALID), _pose_check),
-        "mcap_messages": Target(_mcap_messages_strategy(), _mcap_check),
-        "mcap_file": Target(mutated(MCAP_FILE_VALID), _mcap_file_check),
-        "checkpoint_header": Target(_checkpoint_header_strategy(), _checkpoint_header_check),
-        "checkpoint_bytes": Target(mutated(_checkpoint_bytes_valid()), _checkpoint_bytes_check),
+                                  _intrinsics_check, (".json", json.dumps(INTRINSICS_VALID))),
+        "transforms_json": Target(json_like(NERF_VALID), _nerf_check, json.dumps(NERF_VALID), _nerf_setup),
+        "tsukuba_poses": Target(text_of(12, TSUKUBA_VALID), _tsukuba_check, TSUKUBA_VALID),
+        "sevenscenes_pose": Target(text_of(4, POSE_VALID), _pose_check, POSE_VALID),
+        "mcap_messages": Target(_mcap_messages_strategy(), _mcap_check, mcap_valid),
+        "mcap_file": Target(mutated(MCAP_FILE_VALID), _mcap_file_check, MCAP_FILE_VALID),
+        "checkpoint_header": Target(_checkpoint_header_strategy(), _checkpoint_header_check, []),
+        "checkpoint_bytes": Target(mutated(_checkpoint_bytes_valid()), _checkpoint_bytes_check,
+                                   _checkpoint_bytes_valid()),
     }
 
 
@@ -432,13 +441,20 @@ TARGET_NAMES = ("tum_trajectory", "kitti_trajectory", "trajectory_autodetect", "
 def run_target(name: str, examples: int, seed: int = 0) -> dict:
     """Fuzz one target with ``examples`` generated inputs; raises the first non-``VOError`` failure (shrunk).
 
-    Returns ``{"examples": run, "ok": parsed, "errors": VOErrors raised}``.
+    Returns ``{"examples": run, "ok": parsed, "errors": VOErrors raised}``. The target's valid example is
+    parsed first (a strategy that mutates a file the parser rejects would test nothing).
     """
     target = _targets()[name]
     counts = {"examples": 0, "ok": 0, "errors": 0}
     with tempfile.TemporaryDirectory(prefix=f"fuzz-{name}-") as d:
         workdir = Path(d)
         target.setup(workdir)
+        old = os.getcwd()
+        os.chdir(workdir)
+        try:
+            target.check(workdir, target.valid)
+        finally:
+            os.chdir(old)
 
         @hypothesis_seed(seed)
         @settings(max_examples=examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
