@@ -174,3 +174,21 @@ def test_images_option_moves_the_root(pairs_fixture, tmp_path):
                     str(out)]) == 0
     assert json.loads(out.read_text())["ours"]["pairs"] == 5
     assert vo_main(["eval", "--data", f"pairs:{moved}", "--no-progress"]) == 2  # images not beside the file
+
+
+def test_write_pairs_round_trip(rng):
+    import tempfile
+
+    from vo.twoview import pairs_from_poses, write_pairs
+
+    T = np.stack([se3_from_Rt(so3_exp(rng.normal(size=3) * 0.3), rng.normal(size=3)) for _ in range(7)])
+    K = np.array([[500.0, 0, 319.5], [0, 505.0, 239.5], [0, 0, 1]])
+    pairs = pairs_from_poses([f"im{k}.png" for k in range(7)], K, T, gap=2, step=2)
+    assert [(p.name0, p.name1) for p in pairs] == [("im0.png", "im2.png"), ("im2.png", "im4.png"),
+                                                    ("im4.png", "im6.png")]
+    with tempfile.TemporaryDirectory() as d:
+        back = read_pairs(write_pairs(f"{d}/p.txt", pairs))
+    for p, q in zip(pairs, back, strict=True):
+        np.testing.assert_allclose(q.T_cam1_from_cam0, p.T_cam1_from_cam0, atol=1e-15)
+        np.testing.assert_array_equal(q.K0, K)
+    np.testing.assert_allclose(back[1].T_cam1_from_cam0, se3_inverse(T[4]) @ T[2], atol=1e-15)

@@ -162,3 +162,29 @@ def pose_auc(errors: Sequence[float] | np.ndarray, thresholds: Sequence[float] =
         y = np.concatenate([recall[:k], [recall[k - 1]]])
         out.append(float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(x)) / t))
     return out
+
+
+# --------------------------------------------------------------------------------------------- writing
+
+
+def pairs_from_poses(names: Sequence[str], K: np.ndarray, T_world_from_cam: np.ndarray, gap: int,
+                     step: int = 1) -> list[Pair]:
+    """Pairs (k, k + gap) for k = 0, step, 2·step, … of one camera's images ``names`` with poses
+    ``T_world_from_cam`` (M, 4, 4): a pairs benchmark from any sequence with ground truth."""
+    if gap < 1 or step < 1:
+        raise ValueError(f"gap and step must be >= 1, got {gap}, {step}")
+    T = np.asarray(T_world_from_cam, dtype=np.float64)
+    return [Pair(names[a], names[a + gap], 0, 0, np.asarray(K, dtype=np.float64), np.asarray(K, dtype=np.float64),
+                 se3_inverse(T[a + gap]) @ T[a], k + 1)
+            for k, a in enumerate(range(0, len(names) - gap, step))]
+
+
+def write_pairs(path: str | Path, pairs: Sequence[Pair]) -> Path:
+    """A pairs file that :func:`read_pairs` reads back exactly (17 significant digits)."""
+    lines = []
+    for p in pairs:
+        values = [*p.K0.reshape(-1), *p.K1.reshape(-1), *p.T_cam1_from_cam0.reshape(-1)]
+        lines.append(f"{p.name0} {p.name1} {p.rot0} {p.rot1} " + " ".join(repr(float(v)) for v in values))
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path
