@@ -314,3 +314,18 @@ def test_no_intrinsics_at_all_names_both_options(tmp_path, rng):
     with pytest.raises(InputError, match="beside the video, or pass --intrinsics FILE"):
         open_sequence(video)
     assert open_sequence(video, fov_deg=60.0).intrinsics.fx == pytest.approx(W / 2 / np.tan(np.pi / 6), abs=1e-9)
+
+
+def test_vo_run_with_no_flag_at_all(tmp_path, rng):
+    """``vo run PATH`` alone (network front-end, shipped checkpoint, default outputs under the current folder)."""
+    import os
+
+    write_seven_scenes(tmp_path / "data" / "office" / "seq-01", rng, n=8)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", "data/office/seq-01"], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = next((tmp_path / "runs").iterdir())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["format"] == "7scenes" and summary["frames"] == 8 and "metrics" in summary
+    assert len(list((tmp_path / "recordings").glob("office-seq-01-*.rrd"))) == 1
