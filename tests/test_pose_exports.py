@@ -287,3 +287,33 @@ def test_classical_front_end_landmarks_in_points3d(tmp_path):
     assert vo_main(["export-poses", str(tmp_path / "o"), "--to", "colmap"]) == 0  # from the run folder alone
     again = pycolmap.Reconstruction(str(tmp_path / "o" / "colmap" / "sparse" / "0"))
     assert again.num_points3D() == rec.num_points3D()
+
+
+def test_video_frames_are_written_for_the_exports(tmp_path):
+    import cv2
+    import yaml
+
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=16, width=160, height=120, seed=2))
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
+    for image in seq.images:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    writer.release()
+    K = seq.K
+    (tmp_path / "walk.yaml").write_text(yaml.safe_dump({"fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                                                        "cx": float(K[0, 2]), "cy": float(K[1, 2])}))
+    out = tmp_path / "out"
+    assert vo_main(["run", str(video), "--frontend", "opencv", "--out", str(out), "--no-record", "--no-progress",
+                    "--export-nerfstudio", str(tmp_path / "ns" / "transforms.json")]) == 0
+    _, T = read_tum(out / "trajectory.tum")
+    ns = open_sequence(tmp_path / "ns" / "transforms.json")
+    assert len(ns) == 16 and ns.intrinsics.fx == K[0, 0]
+    np.testing.assert_allclose(np.stack([ns.ground_truth[k] for k in range(16)]), T, atol=1e-8)
+    frame5 = [f for f in ns][5].image
+    cap = cv2.VideoCapture(str(video))
+    for _ in range(6):
+        ok, bgr = cap.read()
+    np.testing.assert_array_equal(frame5, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))  # the video's own frame 5
+    # frames.json now points at the written frames: the run folder alone exports again.
+    assert vo_main(["export-poses", str(out), "--to", "colmap"]) == 0
+    assert open_sequence(out / "colmap").ground_truth[3] is not None

@@ -62,15 +62,20 @@ def export_run_dir(run_dir: str | Path, target: ExportTarget | str, dest: str | 
 def write_run_exports(result, reader, colmap: str | Path | None = None,
                       nerfstudio: str | Path | None = None) -> dict[str, Path]:
     """After a run: ``frames.json``, ``graph.g2o`` and (when the front-end triangulated) ``landmarks.npz`` in its
-    folder, and the exports asked for.
+    folder, and the exports asked for. A video's or MCAP file's frames are written to ``images/`` in the run
+    folder first (as the run saw them, undistorted), since the exports point at image files.
 
     ``result`` is the :class:`vo.runner.RunResult` of ``reader``; returns {what: path written}.
     """
     from vo.export.g2o import write_g2o
-    from vo.export.runinfo import run_frames, write_run_frames
+    from vo.export.runinfo import extract_frames, run_frames, write_run_frames
 
     traj = result.trajectory
     frames = run_frames(reader, traj.frame_indices, traj.timestamps)
+    # Frames without image files (video, MCAP) are written out for the exports, and frames.json points at them.
+    extracted = (colmap is not None or nerfstudio is not None) and any(p is None for p in frames.images)
+    if extracted:
+        frames = extract_frames(reader, frames, Path(result.out_dir) / "images")
     written = {"frames": write_run_frames(result.out_dir, frames)}
     if result.graph is not None:
         written["graph"] = write_g2o(Path(result.out_dir) / "graph.g2o", result.graph.measurements(),
@@ -79,7 +84,7 @@ def write_run_exports(result, reader, colmap: str | Path | None = None,
 
     poses = dict(zip(traj.frame_indices.tolist(), traj.T_world_from_cam, strict=True))
     landmarks = merge_window_landmarks(getattr(result, "landmarks", []), poses, reader.intrinsics.K)
-    if landmarks is not None and reader.undistorted:  # tracked on undistorted frames; exported: the files
+    if landmarks is not None and reader.undistorted and not extracted:  # tracked undistorted; exported: the files
         landmarks = distort_observations(landmarks, reader.intrinsics.K, reader.source_intrinsics.distortion)
     if landmarks is not None:
         written["landmarks"] = write_landmarks(Path(result.out_dir) / LANDMARKS_FILE, landmarks)

@@ -81,9 +81,36 @@ def read_run_frames(run_dir: str | Path) -> RunFrames:
         raise InputError(f"malformed ({e.__class__.__name__}: {e})", path) from None
 
 
+def extract_frames(reader, frames: RunFrames, folder: str | Path) -> RunFrames:
+    """Write the frames of ``frames`` (as the run saw them: undistorted when the reader undistorts) from
+    ``reader`` to ``folder/frame_XXXXXX.png``; the same frames with those images and the frames' camera."""
+    import cv2
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{folder}: cannot create the image folder ({e.strerror or e})") from None
+    wanted = {int(i): k for k, i in enumerate(frames.frame_indices)}
+    images: list[Path | None] = [None] * len(wanted)
+    for frame in reader:
+        k = wanted.get(int(frame.index))
+        if k is None:
+            continue
+        path = folder / f"frame_{int(frame.index):06d}.png"
+        if not cv2.imwrite(str(path), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)):
+            raise OutputError(f"{path}: cannot write the frame")
+        images[k] = path.resolve()
+    if any(p is None for p in images):
+        raise InputError(f"the sequence gave {sum(p is not None for p in images)} of the run's {len(images)} "
+                         "frames on a second read", reader.source)
+    return RunFrames(frames.sequence, frames.format, reader.intrinsics, frames.frame_indices, frames.timestamps,
+                     images)
+
+
 def require_image_files(frames: RunFrames, what: str) -> list[Path]:
     """The image paths, or an InputError when the frames have no image files (video, MCAP input)."""
     if any(p is None for p in frames.images):
         raise InputError(f"{what} needs image files, but the frames of this {frames.format} input have none "
-                         "(extract the frames to an image folder first)")
+                         "(vo run --export-colmap / --export-nerfstudio writes them)")
     return list(frames.images)
