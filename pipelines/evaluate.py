@@ -70,6 +70,10 @@ def main(args: argparse.Namespace) -> int:
             from vo.errors import ConfigError
 
             raise ConfigError("--images is only for --data pairs:FILE")
+        if args.save is not None:
+            from vo.errors import ConfigError
+
+            raise ConfigError("--save records camera sets; --data pairs:FILE has none to record")
         result = evaluate_pairs_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
                                            no_motion=args.no_motion, images_dir=args.images, device=args.device,
                                            progress=not args.no_progress)

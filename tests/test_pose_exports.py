@@ -317,3 +317,22 @@ def test_video_frames_are_written_for_the_exports(tmp_path):
     # frames.json now points at the written frames: the run folder alone exports again.
     assert vo_main(["export-poses", str(out), "--to", "colmap"]) == 0
     assert open_sequence(out / "colmap").ground_truth[3] is not None
+
+
+def test_compare_graph_with_kitti_ground_truth_and_sim3_graph(run, tmp_path, capsys):
+    from vo.trajio import write_kitti
+
+    seq = open_sequence(run["seq"])
+    write_kitti(tmp_path / "gt.kitti", np.stack([seq.ground_truth[i] for i in range(len(seq))]))
+    js = tmp_path / "e.json"
+    assert vo_main(["compare", str(run["out"] / "graph.g2o"), str(tmp_path / "gt.kitti"), "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert d["skipped"] == 0 and d["rotation_deg"]["max"] < 1e-3
+    # A Sim(3) graph is written with the rigid part of its measurements and poses.
+    out = tmp_path / "sim3"
+    assert vo_main(["run", str(run["seq"]), "--frontend", "oracle", "--sim3", "--out", str(out), "--no-record",
+                    "--no-progress"]) == 0
+    graph, values = gtsam.readG2o(str(out / "graph.g2o"), True)
+    assert graph.size() == json.loads((out / "summary.json").read_text())["graph_edges"] and values.size() > 0
+    assert vo_main(["compare", str(out / "graph.g2o"), str(run["seq"]), "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["translation_pct"]["max"] < 1e-2
