@@ -55,20 +55,21 @@ def find_model(root: Path) -> Path | None:
 # --------------------------------------------------------------------------------------------- parsing
 
 
+# COLMAP parameters → (fx, fy, cx, cy, OpenCV distortion) for the models that OpenCV's pinhole model covers.
+_TO_OPENCV = {
+    "SIMPLE_PINHOLE": lambda p: (p[0], p[0], p[1], p[2], ()),
+    "PINHOLE": lambda p: (p[0], p[1], p[2], p[3], ()),
+    "SIMPLE_RADIAL": lambda p: (p[0], p[0], p[1], p[2], (p[3], 0.0, 0.0, 0.0)),
+    "RADIAL": lambda p: (p[0], p[0], p[1], p[2], (p[3], p[4], 0.0, 0.0)),
+    "OPENCV": lambda p: (p[0], p[1], p[2], p[3], tuple(p[4:])),
+    "FULL_OPENCV": lambda p: (p[0], p[1], p[2], p[3], tuple(p[4:])),
+}
+
+
 def _intrinsics(model: str, width: int, height: int, params: list[float], where: Path) -> CameraIntrinsics:
-    p = params
-    if model == "SIMPLE_PINHOLE":
-        fx = fy = p[0]; cx, cy = p[1], p[2]; dist = ()  # noqa: E702
-    elif model == "PINHOLE":
-        fx, fy, cx, cy = p; dist = ()  # noqa: E702
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]; cx, cy = p[1], p[2]; dist = (p[3], 0.0, 0.0, 0.0)  # noqa: E702
-    elif model == "RADIAL":
-        fx = fy = p[0]; cx, cy = p[1], p[2]; dist = (p[3], p[4], 0.0, 0.0)  # noqa: E702
-    elif model in ("OPENCV", "FULL_OPENCV"):
-        fx, fy, cx, cy = p[:4]; dist = tuple(p[4:])  # noqa: E702
-    else:
+    if model not in _TO_OPENCV:
         raise InputError(f"camera model {model} is not supported (pinhole and OpenCV models only)", where)
+    fx, fy, cx, cy, dist = _TO_OPENCV[model](params)
     if not any(dist):
         dist = ()
     K = CameraIntrinsics(float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5, int(width), int(height),
