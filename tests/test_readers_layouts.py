@@ -146,6 +146,8 @@ def test_seven_scenes_bad_inputs(tmp_path, rng, caplog):
     (seq / "frame-000001.pose.txt").write_text("-inf -inf -inf -inf\n" * 4)
     reader = open_sequence(seq)
     assert sorted(reader.ground_truth) == [0, 2] and "not finite" in caplog.text  # lost tracking: no GT
+    assert reader.warnings == [f"{seq}: 1 pose files are not finite (lost tracking): those frames have no ground "
+                               "truth"]
     (seq / "frame-000002.pose.txt").unlink()
     assert sorted(open_sequence(seq).ground_truth) == [0]
     (seq / "frame-000000.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
@@ -283,6 +285,7 @@ def test_exif_focal_length_and_fov(tmp_path, rng, caplog):
     K = reader.intrinsics
     assert K.fx == K.fy == pytest.approx(28 * W / 36, abs=1e-12) and (K.cx, K.cy) == ((W - 1) / 2, (H - 1) / 2)
     assert "EXIF" in caplog.text and "28 mm (35 mm equivalent)" in caplog.text
+    assert len(reader.warnings) == 1 and "28 mm (35 mm equivalent)" in reader.warnings[0]  # kept for the summary
     write_jpegs(tmp_path / "plane", rng, {0x920A: 4.2, 0xA20E: 2000.0, 0xA210: 3})  # 2000 px per cm
     assert open_sequence(tmp_path / "plane").intrinsics.fx == pytest.approx(4.2 * 2000 / 10, abs=1e-9)
 
@@ -329,3 +332,22 @@ def test_vo_run_with_no_flag_at_all(tmp_path, rng):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["format"] == "7scenes" and summary["frames"] == 8 and "metrics" in summary
     assert len(list((tmp_path / "recordings").glob("office-seq-01-*.rrd"))) == 1
+
+
+def test_exif_guess_is_in_the_summary(tmp_path, rng):
+    from PIL import Image
+
+    from vo.api import run_vo
+    from vo.synth import SceneKind, SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=10, width=160, height=120, seed=4))
+    (tmp_path / "photos").mkdir()
+    for k, image in enumerate(seq.images):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = 35
+        Image.fromarray(image).save(tmp_path / "photos" / f"p{k}.jpg", exif=exif, quality=95)
+    from vo.odometry import KeyframePolicy, OdometryConfig
+
+    run = run_vo(tmp_path / "photos", "opencv", odometry=OdometryConfig(keyframes=KeyframePolicy.ALL),
+                 out_dir=tmp_path / "out", record=False)
+    assert any("EXIF" in w and "35 mm (35 mm equivalent)" in w for w in run.summary["warnings"])

@@ -215,6 +215,8 @@ def run_sequence(
     writer = hooks.writer = TrajectoryWriter(out_dir, stem=PARTIAL_STEM)
     if recorder is not None and recorder.enabled:
         recorder.log_static_setup(reader.intrinsics)
+        for w in getattr(reader, "warnings", []):
+            recorder.log_warning(w)
     t_start = time.perf_counter()
     decode_s = 0.0
     frames = iter(reader)
@@ -285,7 +287,7 @@ def run_sequence(
         "window_quality": dict(odo.window_quality),
         "windows_rejected": odo.window_quality["held"],
         "degenerate_frames": dict(odo.degenerate_frames),
-        "warnings": odo.warnings + list(getattr(estimator, "warnings", [])),
+        "warnings": list(getattr(reader, "warnings", [])) + odo.warnings + list(getattr(estimator, "warnings", [])),
     }
     if hasattr(estimator, "summary") and callable(estimator.summary):  # a refinement's before/after figures
         summary["refine"] = estimator.summary()

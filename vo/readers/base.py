@@ -137,6 +137,7 @@ class SequenceReader(ABC):
             else intrinsics
         )
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self.warnings: list[str] = []  # what the reader had to guess or drop (the run's summary lists them)
 
     def __len__(self) -> int:
         return len(self.indices)

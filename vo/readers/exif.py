@@ -71,19 +71,21 @@ def exif_focal_px(path: Path, size: tuple[int, int]) -> tuple[float, str] | None
 
 
 def missing_intrinsics(options: OpenOptions, size: tuple[int, int], first_image: Path | None,
-                       where: Path, hint: str) -> CameraIntrinsics:
-    """Intrinsics when no file gives them: ``options.fov_deg``, else EXIF of ``first_image``, else an
-    InputError naming ``where``, ``hint`` (where a file would be found), ``--intrinsics`` and ``--fov``."""
+                       where: Path, hint: str) -> tuple[CameraIntrinsics, str | None]:
+    """Intrinsics when no file gives them, and the warning to keep when they are a guess: ``options.fov_deg``,
+    else EXIF of ``first_image``, else an InputError naming ``where``, ``hint`` (where a file would be found),
+    ``--intrinsics`` and ``--fov``."""
     if options.fov_deg is not None:
-        return intrinsics_from_fov(options.fov_deg, size)
+        return intrinsics_from_fov(options.fov_deg, size), None
     found = exif_focal_px(first_image, size) if first_image is not None else None
     if found is not None:
         f_px, how = found
         K = centred(f_px, size)
         check_intrinsics(K, first_image)
-        log.warning("%s: no intrinsics file; focal length %s from the EXIF data of %s gives fx = fy = %.1f px, "
-                    "principal point at the centre, no distortion (pass --intrinsics FILE for a calibration)",
-                    where, how, first_image.name, f_px)
-        return K
+        note = (f"{where}: no intrinsics file; focal length {how} from the EXIF data of {first_image.name} gives "
+                f"fx = fy = {f_px:.1f} px, principal point at the centre, no distortion (pass --intrinsics FILE "
+                "for a calibration)")
+        log.warning(note)
+        return K, note
     raise InputError(f"missing intrinsics: {hint}, or pass --intrinsics FILE (fx fy cx cy) or --fov DEG "
                      "(horizontal field of view)", where)

@@ -30,10 +30,14 @@ def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
         raise InputError("folder has no images", folder)
     size = image_size(images[0])
     resolved = None if options.fov_deg is not None else resolve_intrinsics(options, size, folder, folder.parent)
-    intrinsics = resolved[0] if resolved is not None else missing_intrinsics(
-        options, size, images[0], folder,
-        "put intrinsics.yaml/.json (fx fy cx cy) in or beside the folder (the images have no EXIF focal length)")
-    return ImageFilesReader(
+    note = None
+    if resolved is not None:
+        intrinsics = resolved[0]
+    else:
+        intrinsics, note = missing_intrinsics(
+            options, size, images[0], folder,
+            "put intrinsics.yaml/.json (fx fy cx cy) in or beside the folder (the images have no EXIF focal length)")
+    reader = ImageFilesReader(
         name=folder.resolve().name,
         fmt=SequenceFormat.FOLDER,
         source=folder,
@@ -43,3 +47,6 @@ def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
         options=options,
         image_paths=images,
     )
+    if note:
+        reader.warnings.append(note)
+    return reader

@@ -95,11 +95,7 @@ def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
             lost += 1
         else:
             ground_truth[k] = T
-    if lost:
-        log.warning("%s: %d pose files are not finite (lost tracking): those frames have no ground truth",
-                    folder, lost)
-
-    return ImageFilesReader(
+    reader = ImageFilesReader(
         name=f"{folder.resolve().parent.name}-{folder.resolve().name}",
         fmt=SequenceFormat.SEVEN_SCENES,
         source=folder,
@@ -109,3 +105,8 @@ def open_reader(folder: Path, options: OpenOptions) -> ImageFilesReader:
         options=options,
         image_paths=images,
     )
+    if lost:
+        note = f"{folder}: {lost} pose files are not finite (lost tracking): those frames have no ground truth"
+        log.warning(note)
+        reader.warnings.append(note)
+    return reader

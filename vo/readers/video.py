@@ -96,8 +96,8 @@ def open_reader(path: Path, options: OpenOptions) -> VideoReader:
         beside = [path.with_suffix(s) for s in (".yaml", ".yml", ".json")]
         intrinsics_path = next((p for p in beside if p.is_file()), None) or find_intrinsics_file(path.parent)
     if intrinsics_path is None:
-        intrinsics = missing_intrinsics(options, size, None, path,
-                                        f"put {path.stem}.yaml or intrinsics.yaml (fx fy cx cy) beside the video")
+        intrinsics, _ = missing_intrinsics(options, size, None, path,
+                                           f"put {path.stem}.yaml or intrinsics.yaml (fx fy cx cy) beside the video")
     else:
         if not Path(intrinsics_path).is_file():
             raise InputError("intrinsics file not found", intrinsics_path)
