@@ -37,7 +37,8 @@ def noisy(rng: np.random.Generator, T: np.ndarray) -> np.ndarray:
     return T @ se3_from_Rt(so3_exp(rng.normal(scale=0.002, size=3)), rng.normal(scale=0.005, size=3))
 
 
-def bench_isam2(n_poses: int, stride: int, checkpoints: list[int]) -> None:
+def isam2_update_times(n_poses: int, stride: int) -> list[tuple[int, float, int]]:
+    """``(graph size after the update, seconds, factors added)`` of every ISAM2 update up to ``n_poses``."""
     rng = np.random.default_rng(0)
     T = ground_truth(rng, n_poses)
     g = PoseGraph(GraphConfig())
@@ -64,7 +65,11 @@ def bench_isam2(n_poses: int, stride: int, checkpoints: list[int]) -> None:
         times.append((new[-1] + 1, time.perf_counter() - t0, n_factors))
         pose.clear()
         known = new[-1] + 1
+    return times
 
+
+def bench_isam2(n_poses: int, stride: int, checkpoints: list[int]) -> None:
+    times = isam2_update_times(n_poses, stride)
     print(
         f"ISAM2, window {WINDOW} poses, {stride} new per update, "
         f"{statistics.median(f for _, _, f in times):.0f} factors per update (median)"

@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("pipelines.evaluate", "evaluate camera-pose accuracy (rotation@15°, centre@0.1) for N = 2…8"),
     "model-info": ("pipelines.model_info", "parameters and FLOPs of a preset or checkpoint"),
     "export": ("pipelines.export", "write an inference checkpoint without the optimiser state"),
+    "bench": ("pipelines.bench", "run the benchmark suite and write BENCHMARKS.md (--quick for a short run)"),
     "export-poses": ("pipelines.export_poses", "write a run's poses as a COLMAP model or a transforms.json"),
 }
 
