@@ -222,6 +222,18 @@ def test_colmap_camera_models_and_bad_inputs(tmp_path, rng):
         open_sequence(tmp_path / "b")
     assert_names(err, images_bin)
 
+    write_colmap(tmp_path / "p", rng)
+    cams = tmp_path / "p" / "sparse" / "0" / "cameras.txt"
+    cams.write_text("1 PINHOLE 64 48 50 52 32\n")
+    with pytest.raises(InputError, match="line 1: PINHOLE has 4 parameters, got 3") as err:
+        open_sequence(tmp_path / "p")
+    assert_names(err, cams)
+    cams.write_text("1 PINHOLE 64 48 50 52 32 24\n2 PINHOLE 64 48 60 52 32 24\n")
+    lines = (cams.parent / "images.txt").read_text().replace(" 1 frame2.jpg", " 2 frame2.jpg")
+    (cams.parent / "images.txt").write_text(lines)
+    with pytest.raises(InputError, match="another camera than frame1.jpg"):
+        open_sequence(tmp_path / "p")
+
     write_colmap(tmp_path / "m", rng)
     (tmp_path / "m" / "images" / "frame3.jpg").unlink()
     with pytest.raises(InputError, match="image frame3.jpg of the model is not in images/"):
