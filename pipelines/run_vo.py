@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="also write the poses as a COLMAP text model (DIR/sparse/0, DIR/images)")
     out.add_argument("--export-nerfstudio", type=Path, default=None, metavar="FILE",
                      help="also write the poses as a nerfstudio / instant-ngp transforms.json")
+    out.add_argument("--export-frames", action="store_true",
+                     help="exports point at the frames as the run saw them (undistorted, written to OUT/images) "
+                          "instead of the input files: pinhole cameras, as Gaussian-splatting trainers need")
 
 
 def check_arguments(args: argparse.Namespace) -> None:
@@ -159,6 +162,7 @@ def main(args: argparse.Namespace) -> int:
         run = run_vo(reader, frontend, odometry=config, out_dir=args.out, record=not args.no_record,
                      recording=args.save, connect=args.connect, spawn=args.spawn, mcap=args.mcap,
                      export_colmap=args.export_colmap, export_nerfstudio=args.export_nerfstudio,
+                     export_frames=args.export_frames,
                      alignment=Alignment(args.align), progress=bar)
     finally:
         if bar is not None:

@@ -336,3 +336,26 @@ def test_compare_graph_with_kitti_ground_truth_and_sim3_graph(run, tmp_path, cap
     assert graph.size() == json.loads((out / "summary.json").read_text())["graph_edges"] and values.size() > 0
     assert vo_main(["compare", str(out / "graph.g2o"), str(run["seq"]), "--json", str(js)]) == 0
     assert json.loads(js.read_text())["translation_pct"]["max"] < 1e-2
+
+
+def test_export_frames_gives_pinhole_cameras_for_distorted_inputs(run, tmp_path):
+    import yaml
+
+    seq = open_sequence(run["seq"])
+    K = seq.intrinsics
+    calib = tmp_path / "calib.yaml"
+    calib.write_text(yaml.safe_dump({"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy,
+                                     "distortion": [0.05, -0.01, 0.0, 0.0]}))
+    base = ["run", str(run["seq"]), "--frontend", "oracle", "--intrinsics", str(calib), "--no-record",
+            "--no-progress"]
+    assert vo_main([*base, "--out", str(tmp_path / "raw"), "--export-colmap", str(tmp_path / "c_raw")]) == 0
+    line = (tmp_path / "c_raw" / "sparse" / "0" / "cameras.txt").read_text().splitlines()[-1].split()
+    assert line[1] == "OPENCV" and [float(v) for v in line[8:]] == [0.05, -0.01, 0.0, 0.0]  # the files as they are
+    assert vo_main([*base, "--out", str(tmp_path / "und"), "--export-colmap", str(tmp_path / "c_und"),
+                    "--export-frames"]) == 0
+    line = (tmp_path / "c_und" / "sparse" / "0" / "cameras.txt").read_text().splitlines()[-1].split()
+    assert line[1] == "PINHOLE" and float(line[4]) == K.fx
+    written = sorted((tmp_path / "und" / "images").glob("frame_*.png"))
+    assert len(written) == len(seq)
+    undistorted = next(iter(open_sequence(run["seq"], intrinsics=calib))).image
+    np.testing.assert_array_equal(next(iter(open_sequence(tmp_path / "c_und"))).image, undistorted)

@@ -163,6 +163,7 @@ def run_vo(
     mcap: str | Path | None = None,
     export_colmap: str | Path | None = None,
     export_nerfstudio: str | Path | None = None,
+    export_frames: bool = False,
     alignment: Alignment | str = Alignment.SIM3,
     progress=None,
 ) -> VORun:
@@ -173,7 +174,8 @@ def run_vo(
     default ``runs/<sequence>-<model>``. ``record``/``recording``: the Rerun recording and its path (default
     ``recordings/<sequence>-<model>-<date-time>.rrd``); ``connect`` (a viewer URL, ``""`` for the default) and
     ``spawn`` also stream it to a viewer. ``mcap``: also export the poses as foxglove MCAP. ``export_colmap`` (a folder)
-    and ``export_nerfstudio`` (a transforms.json): exports of the trajectory. ``alignment``: of the comparison
+    and ``export_nerfstudio`` (a transforms.json): exports of the trajectory; ``export_frames``: point them at
+    the frames as the run saw them (undistorted, written to ``out_dir/images``) rather than the input files. ``alignment``: of the comparison
     with ground truth. ``progress``: anything with ``update(n)`` (a tqdm bar), called per frame.
     """
     from vo.export.poses import write_run_exports
@@ -214,7 +216,7 @@ def run_vo(
                 publish(partial, final)
             else:
                 log.warning("this run's partial output: %s", partial)
-    outputs = write_run_exports(result, reader, export_colmap, export_nerfstudio)
+    outputs = write_run_exports(result, reader, export_colmap, export_nerfstudio, export_frames)
     if mcap is not None:
         outputs["mcap"] = mcap
     if result.comparison is not None:

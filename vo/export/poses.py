@@ -60,10 +60,11 @@ def export_run_dir(run_dir: str | Path, target: ExportTarget | str, dest: str | 
 
 
 def write_run_exports(result, reader, colmap: str | Path | None = None,
-                      nerfstudio: str | Path | None = None) -> dict[str, Path]:
+                      nerfstudio: str | Path | None = None, write_frames: bool = False) -> dict[str, Path]:
     """After a run: ``frames.json``, ``graph.g2o`` and (when the front-end triangulated) ``landmarks.npz`` in its
-    folder, and the exports asked for. A video's or MCAP file's frames are written to ``images/`` in the run
-    folder first (as the run saw them, undistorted), since the exports point at image files.
+    folder, and the exports asked for. A video's or MCAP file's frames — any input's with ``write_frames`` —
+    are written to ``images/`` in the run folder first, as the run saw them (undistorted: pinhole cameras, as
+    Gaussian-splatting trainers need), and the exports point at them.
 
     ``result`` is the :class:`vo.runner.RunResult` of ``reader``; returns {what: path written}.
     """
@@ -73,7 +74,8 @@ def write_run_exports(result, reader, colmap: str | Path | None = None,
     traj = result.trajectory
     frames = run_frames(reader, traj.frame_indices, traj.timestamps)
     # Frames without image files (video, MCAP) are written out for the exports, and frames.json points at them.
-    extracted = (colmap is not None or nerfstudio is not None) and any(p is None for p in frames.images)
+    extracted = (colmap is not None or nerfstudio is not None) and (write_frames or
+                                                                     any(p is None for p in frames.images))
     if extracted:
         frames = extract_frames(reader, frames, Path(result.out_dir) / "images")
     written = {"frames": write_run_frames(result.out_dir, frames)}
