@@ -254,6 +254,10 @@ def test_detect_new_layouts(tmp_path, rng):
     write_seven_scenes(tmp_path / "s", rng, n=1)
     write_colmap(tmp_path / "c", rng, n=1)
     assert {d: detect_format(tmp_path / d).value for d in "nsc"} == {"n": "nerf", "s": "7scenes", "c": "colmap"}
+    write_seven_scenes(tmp_path / "chess" / "seq-02", rng, n=1)
+    write_seven_scenes(tmp_path / "chess" / "seq-01", rng, n=1)
+    with pytest.raises(InputError, match=r"a 7-Scenes scene: pass one of its sequences \(seq-01, seq-02\)"):
+        open_sequence(tmp_path / "chess")
     (tmp_path / "e").mkdir()
     with pytest.raises(InputError, match="transforms_train.json, cam_traj_truth.txt, sparse/"):
         detect_format(tmp_path / "e")

@@ -104,6 +104,10 @@ def detect_format(path: str | Path) -> SequenceFormat:
         return SequenceFormat.TSUKUBA
     if list_images(path):
         return SequenceFormat.FOLDER
+    seqs = sorted(p.name for p in path.iterdir() if p.is_dir() and is_sevenscenes(p))
+    if seqs:
+        raise InputError(f"a 7-Scenes scene: pass one of its sequences ({', '.join(seqs[:4])}"
+                         f"{', …' if len(seqs) > 4 else ''})", path)
     raise InputError(
         "unknown sequence format: no images and no known layout (rgb.txt, calib.txt, mav0/, transforms.json, "
         "transforms_train.json, cam_traj_truth.txt, sparse/, frame-000000.color.png)",
