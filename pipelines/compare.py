@@ -1,7 +1,8 @@
 """``vo compare EST GT``: score a trajectory file against ground truth (ATE, RPE), print a table, write JSON / PNG.
 
 With a pose graph (``graph.g2o``) as EST, every edge's relative-pose measurement is scored instead (rotation in
-degrees, translation in % of the edge length; :mod:`vo.graph_errors`) and the worst edges are listed. GT is then a
+degrees, translation in % of the edge length; :mod:`vo.graph_errors`), the worst edges are listed, and the same
+edges between the solved poses are summarised (``solved`` in the JSON). GT is then a
 sequence that ``vo run`` reads (its ground truth by frame index), a KITTI pose file (line k = frame k), or a TUM
 file matched by the timestamps of the ``frames.json`` beside the graph.
 """
@@ -116,18 +117,28 @@ def compare_graph(args: argparse.Namespace) -> int:
 
     from vo.errors import ConfigError, OutputError
     from vo.export.g2o import read_g2o
+    from vo.geometry import relative_pose
     from vo.graph_errors import edge_errors, scale_to_estimate
 
     if args.worst < 0:
         raise ConfigError(f"--worst must be >= 0, got {args.worst}")
     measurements, estimate = read_g2o(args.est)
     gt = _ground_truth_by_frame(args.gt, args.est, args.format_gt, args.max_diff)
-    errors = edge_errors(measurements, gt, scale_to_estimate(estimate, gt))
+    scale = scale_to_estimate(estimate, gt)
+    errors = edge_errors(measurements, gt, scale)
+    # The same edges between the solved poses: what the optimisation made of each measurement.
+    solved = edge_errors([(i, j, relative_pose(estimate[i], estimate[j])) for i, j, _ in measurements
+                          if i in estimate and j in estimate], gt, scale)
     print(format_edge_table(errors, args.worst, args.sort))
+    st = solved.stats()
+    if st["rotation_deg"]["median"] is not None:
+        print(f"solved poses over the same edges: rotation median {st['rotation_deg']['median']:.4f} deg "
+              f"(max {st['rotation_deg']['max']:.4f}), translation median {st['translation_pct']['median']:.4f} % "
+              f"(max {st['translation_pct']['max']:.4f})")
     if args.json:
+        out = {"graph": str(args.est), "gt": str(args.gt), **errors.to_dict(), "solved": solved.to_dict()}
         try:
-            args.json.write_text(json.dumps({"graph": str(args.est), "gt": str(args.gt), **errors.to_dict()},
-                                            indent=1) + "\n")
+            args.json.write_text(json.dumps(out, indent=1) + "\n")
         except OSError as e:
             raise OutputError(f"{args.json}: cannot write ({e.strerror or e})") from None
         print(f"wrote {args.json}")

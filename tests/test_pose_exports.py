@@ -216,6 +216,8 @@ def test_compare_graph_with_ground_truth(run, capsys, tmp_path):
     assert d["edges"] == len(read_g2o(out / "graph.g2o")[0]) and d["skipped"] == 0
     # The oracle's measurements are the ground truth: only the file's 6 digits remain.
     assert d["rotation_deg"]["max"] < 1e-3 and d["translation_pct"]["max"] < 1e-2
+    assert d["solved"]["edges"] == d["edges"] and d["solved"]["rotation_deg"]["max"] < 1e-3
+    assert "solved poses over the same edges" in text
     # A TUM ground truth is matched through frames.json.
     assert vo_main(["compare", str(out / "graph.g2o"), str(seq / "groundtruth.txt"), "--json", str(js)]) == 0
     assert json.loads(js.read_text())["edges"] == d["edges"]
