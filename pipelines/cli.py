@@ -18,10 +18,11 @@ from vo.errors import VOError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("pipelines.demo", "render a synthetic sequence, run VO on it and print ATE/RPE (no download)"),
     "run": ("pipelines.run_vo", "run visual odometry on an image sequence"),
-    "compare": ("pipelines.compare", "score a trajectory against ground truth (ATE, RPE)"),
+    "compare": ("pipelines.compare", "score a trajectory against ground truth (ATE, RPE), or a graph.g2o edge by edge"),
     "synth": ("pipelines.synth", "render a synthetic sequence with ground truth (TUM layout)"),
     "train": ("pipelines.train", "train the Camera Ray Token network"),
-    "eval": ("pipelines.evaluate", "evaluate camera-pose accuracy (rotation@15°, centre@0.1) for N = 2…8"),
+    "eval": ("pipelines.evaluate", "evaluate camera-pose accuracy (rotation@15°, centre@0.1) for N = 2…8, or two-view "
+                         "pose AUC on a pairs file"),
     "model-info": ("pipelines.model_info", "parameters and FLOPs of a preset or checkpoint"),
     "export": ("pipelines.export", "write an inference checkpoint without the optimiser state"),
     "export-poses": ("pipelines.export_poses", "write a run's poses as a COLMAP model or a transforms.json"),
