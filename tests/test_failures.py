@@ -141,7 +141,7 @@ def test_identical_frames_are_an_error_not_a_trajectory(sequence, tmp_path, caps
     assert rc == 2
     assert line.startswith(f"vo run: error: {seq}: nothing could be estimated: all 7 windows were rejected")
     assert "are identical images (no motion)" in line
-    assert not (out / "trajectory.tum").exists()
+    assert list(out.iterdir()) == []  # no trajectory, and no partial one of held poses
 
 
 @pytest.mark.parametrize("kind", ["black", "tiny"])

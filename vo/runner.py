@@ -185,10 +185,10 @@ def publish(partial: Path, final: Path) -> None:
         raise OutputError(f"{final}: cannot move the finished file into place ({e.strerror or e})") from None
 
 
-def _keep_partial(writer: TrajectoryWriter) -> None:
-    """After a failure: say where this run's poses are, or remove the empty partial files."""
+def _keep_partial(writer: TrajectoryWriter, keep: bool = True) -> None:
+    """After a failure: say where this run's poses are, or remove the partial files (empty, or not ``keep``)."""
     writer.close()
-    if writer.count:
+    if writer.count and keep:
         log.warning("this run's %d poses so far: %s, %s (earlier results in %s untouched)", writer.count,
                     writer.tum_path, writer.kitti_path, writer.out_dir)
     else:
@@ -239,7 +239,8 @@ def run_sequence(
                 mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
         hooks.output_s += time.perf_counter() - t0
     except InputError as e:
-        _keep_partial(writer)
+        # Poses of a run where every window was held are no estimate at all: not kept.
+        _keep_partial(writer, keep=odo.window_quality["held"] < odo.windows or not odo.windows)
         if e.path is None:  # the odometry's complaints are about the sequence: name it
             raise InputError(e.reason, reader.source) from None
         raise
