@@ -73,6 +73,7 @@ class Settings:
     rss_lengths: tuple[int, ...] = (250, 500, 1000)
     rss_size: tuple[int, int] = (640, 480)
     rss_rendered: int = 200
+    sequences: tuple[str, ...] | None = None  # names under data (default: all)
     colmap_runs: int = 1  # COLMAP takes minutes per real sequence; its accuracy is deterministic
     memory_runs: int | None = None  # fresh processes per length (default: repeats)
 
@@ -228,7 +229,7 @@ def sequences(settings: Settings, tmp: Path) -> dict[str, Path]:
             write_tum_layout(generate_sequence(cfg), tmp / "synthetic")}
     if settings.data is not None and settings.data.is_dir():
         for d in sorted(settings.data.iterdir()):
-            if d.is_dir():
+            if d.is_dir() and (settings.sequences is None or d.name in settings.sequences):
                 seqs[d.name] = d
     return seqs
 
@@ -240,16 +241,16 @@ def bench_vo(settings: Settings, tmp: Path) -> dict:
         runs: dict[str, list[dict]] = {}
         for k in range(settings.repeats):
             for fe, args in settings.frontends.items():
-                s = vo_run(seq, args, tmp / "runs" / f"{fe}-{k}")
+                s = _guarded(vo_run, seq, args, tmp / "runs" / f"{fe}-{k}")
                 runs.setdefault(fe, []).append(s)
             for peer in settings.peers:
                 if peer == "colmap" and k > 0 and (k >= settings.colmap_runs or runs["colmap"][0].get("failed")):
                     continue  # a failed initialisation fails again
                 if peer.startswith("f2f-"):
-                    r = frame_to_frame_peer(seq, peer[4:])
+                    r = _guarded(frame_to_frame_peer, seq, peer[4:])
                 else:
                     work = tmp / "colmap" / f"{name}-{k}".replace(" ", "_").replace("×", "x")
-                    r = colmap_peer(seq, work)
+                    r = _guarded(colmap_peer, seq, work)
                     shutil.rmtree(work, ignore_errors=True)
                 runs.setdefault(peer, []).append(r)
         out[name] = {m: _median_run(rs) for m, rs in runs.items()}
@@ -257,6 +258,15 @@ def bench_vo(settings: Settings, tmp: Path) -> dict:
 
 
 STAGES = ("decode", "network", "keyframes", "graph", "output")
+
+
+def _guarded(fn, *args) -> dict:
+    """A method that crashes on a sequence is a table row saying so, not the end of the suite."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - reported in the table
+        reason = (str(e).strip().splitlines() or [""])[-1][:120]
+        return {"failed": f"{e.__class__.__name__}: {reason}".replace("|", "/")}
 
 
 def _median_run(rs: list[dict]) -> dict:

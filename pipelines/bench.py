@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=3, help="runs per timing, the median is reported (≥ 3)")
     p.add_argument("--data", type=Path, default=Path(os.environ["VO_DATA"]) if os.environ.get("VO_DATA") else None,
                    help="folder of real sequences (default $VO_DATA; none: synthetic only)")
+    p.add_argument("--sequences", nargs="+", default=None, metavar="NAME",
+                   help="only these sequences under --data (default: all)")
 
 
 def check_arguments(args: argparse.Namespace) -> None:
@@ -43,7 +45,9 @@ def load_suite():
 def main(args: argparse.Namespace) -> int:
     check_arguments(args)
     suite = load_suite()
-    settings = (suite.Settings.quick_mode if args.quick else suite.Settings)(repeats=args.repeats, data=args.data)
+    sequences = tuple(args.sequences) if args.sequences else None
+    settings = (suite.Settings.quick_mode if args.quick else suite.Settings)(repeats=args.repeats, data=args.data,
+                                                                            sequences=sequences)
     out = suite.run_suite(settings, args.out, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     print(out)
     return 0
