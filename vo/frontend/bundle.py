@@ -36,9 +36,11 @@ class BundleConfig:
     pixel_sigma: float = 1.0
     huber_k: float = 1.345  # in sigmas
     min_views: int = 3
-    max_landmarks: int = 600
-    max_init_error_px: float = 8.0  # triangulated landmarks reprojecting worse than this are left out
-    max_iterations: int = 15
+    max_landmarks: int = 300  # the longest tracks
+    max_init_error_px: float = 3.0  # triangulated landmarks reprojecting worse than this are left out
+    max_iterations: int = 8  # per pass
+    relative_tolerance: float = 1e-4
+    outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
 
 
 def _X(k: int) -> int:
@@ -176,14 +178,17 @@ class BundleAdjustedEstimator:
         values = gtsam.Values()
         for k in range(len(ids)):
             values.insert(_X(k), gtsam.Pose3(T_init[k]))
+        # Fixed frames as very tight priors: a hard constraint would force the slow QR elimination.
+        tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
         for k in fixed:
-            graph.add(gtsam.NonlinearEqualityPose3(_X(k), gtsam.Pose3(T_init[k])))
+            graph.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_init[k]), tight))
         if len(fixed) < 2:  # a new chain: its first pose fixed, the last softly held (sets the scale)
             if not fixed:
                 fixed = [0]
-                graph.add(gtsam.NonlinearEqualityPose3(_X(0), gtsam.Pose3(T_init[0])))
+                graph.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), tight))
             graph.add(gtsam.PriorFactorPose3(_X(len(ids) - 1), gtsam.Pose3(T_init[-1]),
                                              gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.01] * 3])))
+        priors = gtsam.NonlinearFactorGraph(graph)
         obs_all = []
         for j in good:
             views, px = tracks[j]
@@ -191,18 +196,37 @@ class BundleAdjustedEstimator:
             for k, p in zip(views.tolist(), px, strict=True):
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
                 obs_all.append((k, j, p))
-        before = _reprojection_rms(values, obs_all, cal)
+        obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]),
+               np.array([o[2] for o in obs_all]))
+        before = _reprojection_rms(_reprojection_errors(values, obs, len(ids), K))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(c.max_iterations)
+        params.setRelativeErrorTol(c.relative_tolerance)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        except RuntimeError as e:  # an indeterminate system: keep the estimator's poses
-            log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], e)
+            # Second pass without the observations the first left far off (tracks that slid along an edge).
+            e = _reprojection_errors(result, obs, len(ids), K)
+            keep = e < c.outlier_px
+            if (~keep).any() and keep.sum() >= 40:
+                graph2 = gtsam.NonlinearFactorGraph(priors)
+                for m in np.flatnonzero(keep):
+                    k, j, p = obs_all[m]
+                    graph2.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
+                seen = np.unique(obs[1][keep])
+                values2 = gtsam.Values()
+                for k in range(len(ids)):
+                    values2.insert(_X(k), result.atPose3(_X(k)))
+                for j in seen:
+                    values2.insert(_L(int(j)), result.atPoint3(_L(int(j))))
+                result = gtsam.LevenbergMarquardtOptimizer(graph2, values2, params).optimize()
+                obs = tuple(o[keep] for o in obs)
+        except RuntimeError as err:  # an indeterminate system: keep the estimator's poses
+            log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], err)
             stats.update(reproj_before_px=before, reproj_after_px=before)
             self._remember(ids, T_init)
             return T_init, stats
-        after = _reprojection_rms(result, obs_all, cal)
-        stats.update(reproj_before_px=before, reproj_after_px=after)
+        after = _reprojection_rms(_reprojection_errors(result, obs, len(ids), K))
+        stats.update(reproj_before_px=before, reproj_after_px=after, outliers=float(len(obs_all) - len(obs[0])))
         T_out = np.stack([result.atPose3(_X(k)).matrix() for k in range(len(ids))])
         self._remember(ids, T_out)
         return T_out, stats
@@ -222,14 +246,20 @@ class BundleAdjustedEstimator:
         return {"windows": len(self.windows), **{f"median_{k}": v for k, v in med.items()}}
 
 
-def _reprojection_rms(values: gtsam.Values, obs: list, cal: gtsam.Cal3_S2) -> float:
-    """RMS reprojection error (px), each residual clipped at 10 px so a few outliers do not hide the fit."""
-    errs = []
-    for k, j, p in obs:
-        cam = gtsam.PinholeCameraCal3_S2(values.atPose3(_X(k)), cal)
-        try:
-            e = np.linalg.norm(cam.project(values.atPoint3(_L(j))) - p)
-        except RuntimeError:
-            e = 10.0
-        errs.append(min(e, 10.0))
-    return float(np.sqrt(np.mean(np.square(errs))))
+def _reprojection_errors(values: gtsam.Values, obs: tuple[np.ndarray, np.ndarray, np.ndarray], n_views: int,
+                         K: np.ndarray) -> np.ndarray:
+    """Reprojection errors (px) ``(M,)`` of observations ``(views (M,), landmarks (M,), pixels (M, 2))``;
+    points behind a camera count as 10 px."""
+    views, lms, px = obs
+    T_cam_from_ref = np.stack([np.linalg.inv(values.atPose3(_X(k)).matrix()) for k in range(n_views)])
+    uniq, inv = np.unique(lms, return_inverse=True)
+    P = np.stack([values.atPoint3(_L(int(j))) for j in uniq])[inv]  # (M, 3)
+    x = (np.einsum("mij,mj->mi", T_cam_from_ref[views, :3, :3], P) + T_cam_from_ref[views, :3, 3]) @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1)
+    return np.where(np.isfinite(e) & (x[:, 2] > 0), e, 10.0)
+
+
+def _reprojection_rms(errors: np.ndarray) -> float:
+    """RMS of the errors clipped at 10 px, so a few outliers do not hide the fit."""
+    return float(np.sqrt(np.mean(np.minimum(errors, 10.0) ** 2)))

@@ -33,15 +33,19 @@ def _camera(K: np.ndarray, width: int, height: int) -> dict:
 
 
 def relative_pose(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 1.0) -> PoseFit | None:
-    """Relative pose from ``(M, 2)`` pixel matches, or None (fewer than 8 inliers, degenerate samples)."""
+                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 1.0,
+                  max_iterations: int = 1000) -> PoseFit | None:
+    """Relative pose from ``(M, 2)`` pixel matches, or None (fewer than 8 inliers, degenerate samples).
+
+    ``max_iterations`` caps PoseLib's LO-RANSAC (its default, 100 000, costs tens of ms on clean tracks for
+    nothing; OpenCV's estimators keep their own settings)."""
     if len(pts_a) < 8:
         return None
     if solver is GeometrySolver.POSELIB:
         import poselib
 
         cam = _camera(K, *size)
-        pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, {"max_epipolar_error": threshold_px}, {})
+        pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, {"max_epipolar_error": threshold_px, "max_iterations": max_iterations}, {})
         inl = np.asarray(info["inliers"], bool)
         if inl.sum() < 8:
             return None
@@ -60,8 +64,21 @@ def relative_pose(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tup
     return None
 
 
+def refine_relative(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                    T_b_from_a: np.ndarray) -> np.ndarray:
+    """PoseLib's non-linear refinement of a relative pose on inlier matches (unit translation)."""
+    import poselib
+
+    cam = _camera(K, *size)
+    init = poselib.CameraPose()
+    init.R, init.t = T_b_from_a[:3, :3], T_b_from_a[:3, 3]
+    pose, _ = poselib.refine_relative_pose(pts_a, pts_b, init, cam, cam, {})
+    return se3_from_Rt(pose.R, pose.t / max(np.linalg.norm(pose.t), 1e-12))
+
+
 def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 2.0) -> PoseFit | None:
+                  solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 2.0,
+                  max_iterations: int = 1000) -> PoseFit | None:
     """``T_cam_from_ref`` of a camera seeing ``points_3d`` ``(M, 3)`` (reference frame) at ``pts`` ``(M, 2)``."""
     if len(pts) < 6:
         return None
@@ -69,7 +86,8 @@ def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: t
         import poselib
 
         pose, info = poselib.estimate_absolute_pose(pts, points_3d, _camera(K, *size),
-                                                    {"max_reproj_error": threshold_px}, {})
+                                                    {"max_reproj_error": threshold_px,
+                                                     "max_iterations": max_iterations}, {})
         inl = np.asarray(info["inliers"], bool)
         return PoseFit(se3_from_Rt(pose.R, pose.t), inl) if inl.sum() >= 6 else None
     ok, rvec, tvec, idx = cv2.solvePnPRansac(points_3d, pts, K, None, reprojectionError=threshold_px,

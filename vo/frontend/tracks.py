@@ -33,10 +33,10 @@ class FeatureKind(StrEnum):
 class TrackerConfig:
     """Tracking settings; pixel sizes are at the input resolution."""
 
-    max_corners: int = 800
+    max_corners: int = 600
     min_distance_px: int = 10  # between corners
     quality_level: float = 0.005
-    lk_window_px: int = 21
+    lk_window_px: int = 19
     lk_levels: int = 3
     fb_max_px: float = 0.5  # forward-backward disagreement that ends a track
     redetect_fraction: float = 0.7
@@ -158,6 +158,7 @@ class DescriptorTracker:
         self._ids = np.zeros(0, np.int64)
         self._desc: np.ndarray | None = None
         self._seen = np.zeros(0, np.int64)  # frame count when each track was last observed
+        self._views = np.zeros(0, np.int64)  # observations of each track so far
         self._count = 0
         self.memory = 8
         self.last_survival = 1.0
@@ -180,10 +181,20 @@ class DescriptorTracker:
         self.tracks.add(index, ids, pts)
         if desc is None or len(pts) == 0:
             return
-        keep = ~np.isin(self._ids, ids) & (self._seen > self._count - self.memory)
+        # A track is kept for ``memory`` frames once seen twice; a feature seen once only for the next frame.
+        views = np.ones(len(ids), np.int64)
+        if len(self._ids):
+            matched = np.isin(ids, self._ids)
+            prev_views = dict(zip(self._ids.tolist(), self._views.tolist(), strict=True))
+            views[matched] = [prev_views[i] + 1 for i in ids[matched].tolist()]
+            age = self._count - self._seen
+            keep = ~np.isin(self._ids, ids) & ((age < self.memory) & (self._views >= 2))
+        else:
+            keep = np.zeros(0, bool)
         self._ids = np.concatenate([self._ids[keep], ids])
         self._desc = desc if self._desc is None else np.concatenate([self._desc[keep], desc])
         self._seen = np.concatenate([self._seen[keep], np.full(len(ids), self._count)])
+        self._views = np.concatenate([self._views[keep], views])
 
 
 def mutual_ratio_matches(matcher: cv2.BFMatcher, da: np.ndarray, db: np.ndarray, ratio: float):

@@ -17,19 +17,21 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from vo.frames import Frame
 from vo.frontend.geometry import (
     GeometrySolver,
     absolute_pose,
+    refine_relative,
     relative_pose,
     rotation_compensated_parallax,
     rotation_from_homography,
     triangulate,
 )
 from vo.frontend.tracks import FeatureKind, TrackerConfig, make_tracker
-from vo.geometry import se3_from_Rt, se3_inverse
+from vo.geometry import geodesic_angle_deg, se3_from_Rt, se3_inverse
 from vo.odometry import WindowEstimate, WindowQuality
 
 log = logging.getLogger(__name__)
@@ -42,6 +44,8 @@ class WindowConfig:
     solver: GeometrySolver = GeometrySolver.POSELIB
     ransac_px: float = 1.0
     pnp_px: float = 2.0
+    planar_ratio: float = 0.95  # share of tracks a homography explains from which the scene counts as planar
+    planar_parallax_px: float = 3.0  # rotation-compensated parallax from which a planar fit is tested
     min_tracks: int = 30  # shared by a frame pair for two-view geometry
     no_motion_px: float = 0.5  # median flow below which nothing moved
     rotation_only_px: float = 1.0  # median parallax left after removing the rotation: below it, no translation
@@ -126,14 +130,18 @@ class TrackWindowEstimator:
         parallax = rotation_compensated_parallax(pa[inl], pb[inl], K, fit.T_b_from_a[:3, :3])
         if float(np.median(parallax)) < c.rotation_only_px:
             return self._rotation_only(frames, K, "no parallax beyond rotation")
-        X, ok = triangulate(K, fit.T_b_from_a, pa[inl], pb[inl])
-        points, point_ids = X[ok], track_ids[inl][ok]
-        T_cam_from_win: list[np.ndarray | None] = [None] * n
-        T_cam_from_win[0], T_cam_from_win[ref] = np.eye(4), fit.T_b_from_a
-        for k in range(1, n):
-            if k == ref:
-                continue
-            T_cam_from_win[k] = self._pnp(ids[k], points, point_ids, K, size)
+        # A planar scene's twisted solution is a second candidate (with little parallax a homography fits any
+        # scene, and there is nothing to tell apart).
+        candidates = [fit.T_b_from_a]
+        if float(np.median(parallax)) >= c.planar_parallax_px:
+            candidates += [refine_relative(pa[inl], pb[inl], K, size, T)
+                           for T in self._planar_alternatives(pa[inl], pb[inl], K, fit.T_b_from_a)]
+        best = None
+        for T_ref in candidates:  # the candidate the window's other frames place against best
+            poses, err = self._place_frames(ids, ref, T_ref, track_ids[inl], pa[inl], pb[inl], K, size)
+            if best is None or err < best[1]:
+                best = (poses, err)
+        T_cam_from_win = best[0]
         warnings = []
         missing = [k for k in range(n) if T_cam_from_win[k] is None]
         if missing:
@@ -143,13 +151,50 @@ class TrackWindowEstimator:
         T_win_from_cam = np.stack([se3_inverse(T) for T in T_cam_from_win])
         return WindowEstimate(ids, T_win_from_cam, warnings=warnings)
 
-    def _pnp(self, index: int, points: np.ndarray, point_ids: np.ndarray, K: np.ndarray, size) -> np.ndarray | None:
+    def _planar_alternatives(self, pa, pb, K, T_two_view) -> list[np.ndarray]:
+        """The homography's other solution(s) when a plane explains the tracks, else nothing.
+
+        Two views of a plane leave two poses that explain every track equally well; the third and later views
+        of the window tell them apart (the twisted one places them with larger reprojection errors).
+        """
+        H, mask = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0 * self.cfg.ransac_px)
+        if H is None or mask.mean() < self.cfg.planar_ratio:
+            return []
+        return [T for T, _ in _plane_solutions(H, K, pa, pb)
+                if geodesic_angle_deg(T[:3, :3], T_two_view[:3, :3]) > 0.5]
+
+    def _place_frames(self, ids, ref, T_ref, track_ids, pa, pb, K, size) -> tuple[list, float]:
+        """Poses ``T_cam_from_win`` of the window (None where PnP fails) from the reference pair's pose, and the
+        median over the other frames of their median reprojection error (px; inf when none is placed)."""
+        X, ok = triangulate(K, T_ref, pa, pb)
+        points, point_ids = X[ok], track_ids[ok]
+        poses: list[np.ndarray | None] = [None] * len(ids)
+        poses[0], poses[ref] = np.eye(4), T_ref
+        errors = []
+        for k in range(1, len(ids)):
+            if k == ref:
+                continue
+            placed = self._pnp(ids[k], points, point_ids, K, size)
+            if placed is not None:
+                poses[k], e = placed
+                errors.append(e)
+        return poses, float(np.median(errors)) if errors else np.inf
+
+    def _pnp(self, index: int, points: np.ndarray, point_ids: np.ndarray, K: np.ndarray,
+             size) -> tuple[np.ndarray, float] | None:
+        """``T_cam_from_win`` of frame ``index`` by PnP on the window's points, and its median reprojection error."""
         tid, pts = self.tracks.observations(index)
         _, kp, kt = np.intersect1d(point_ids, tid, assume_unique=True, return_indices=True)
         if len(kp) < 12:
             return None
         fit = absolute_pose(pts[kt], points[kp], K, size, self.cfg.solver, self.cfg.pnp_px)
-        return None if fit is None or fit.inliers.sum() < 12 else fit.T_b_from_a
+        if fit is None or fit.inliers.sum() < 12:
+            return None
+        T = fit.T_b_from_a
+        x = (points[kp] @ T[:3, :3].T + T[:3, 3]) @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = float(np.median(np.linalg.norm(x[:, :2] / x[:, 2:] - pts[kt], axis=1)))
+        return T, err
 
     def _held(self, frames: list[Frame], reason: str) -> WindowEstimate:
         msg = f"window at frame {frames[0].index}: {reason}; poses held"
@@ -172,6 +217,21 @@ class TrackWindowEstimator:
         log.warning(msg)
         return WindowEstimate([f.index for f in frames], np.stack([se3_inverse(t) for t in T]),
                               quality=WindowQuality.ROTATION_ONLY, warnings=[msg])
+
+
+def _plane_solutions(H: np.ndarray, K: np.ndarray, pa: np.ndarray, pb: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Decompositions of H: ``(T_b_from_a (4, 4) with unit translation, plane normal (3,) in a)`` with most of the
+    tracks in front of both cameras."""
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(H, K)
+    out = []
+    for R, t, n in zip(Rs, ts, ns, strict=True):
+        t = t.reshape(3)
+        if np.linalg.norm(t) < 1e-9:
+            continue
+        T = se3_from_Rt(R, t / np.linalg.norm(t))
+        if triangulate(K, T, pa, pb, min_angle_deg=0.0)[1].mean() > 0.5:
+            out.append((T, n.reshape(3) / np.linalg.norm(n)))
+    return out
 
 
 def _fill_missing(T_list: list) -> None:
