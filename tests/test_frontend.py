@@ -142,3 +142,68 @@ def test_klt_run_beats_the_frame_to_frame_baseline(walk, tmp_path):
     r = ate(T, walk.T_world_from_cam, Alignment.SIM3)
     base = r.rmse / r.path_length * 100
     assert ours < 2.0 and ours < 0.5 * base
+
+
+class _PerturbedGroundTruth:
+    """Ground-truth window poses with a seeded error (0.7° rotation, 3 % of the span in position per frame)."""
+
+    def __init__(self, seed: int = 0):
+        from vo.odometry import GroundTruthEstimator
+
+        self.inner = GroundTruthEstimator(8)
+        self.window_size = 8
+        self.rng = np.random.default_rng(seed)
+
+    def estimate(self, frames):
+        from vo.odometry import WindowEstimate
+
+        T = self.inner.estimate(frames).T_win_from_cam.copy()
+        span = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max()
+        for k in range(1, len(T)):
+            T[k, :3, :3] = T[k, :3, :3] @ so3_exp(self.rng.normal(0.0, np.radians(0.7), 3))
+            T[k, :3, 3] += self.rng.normal(0.0, 0.03 * span, 3)
+        return WindowEstimate([f.index for f in frames], T)
+
+
+def test_bundle_adjustment_repairs_perturbed_window_poses(walk, tmp_path):
+    from vo.frontend.bundle import BundleAdjustedEstimator
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    noisy = run_sequence(open_sequence(tmp_path / "seq"), _PerturbedGroundTruth(0), tmp_path / "a")
+    ba = run_sequence(open_sequence(tmp_path / "seq"), BundleAdjustedEstimator(_PerturbedGroundTruth(0)),
+                      tmp_path / "b")
+    before, after = noisy.comparison.ate.percent_of_path, ba.comparison.ate.percent_of_path
+    assert after < 0.3 * before, (before, after)
+    r = ba.summary["refine"]
+    assert r["windows"] == ba.summary["windows"]
+    assert r["median_reproj_after_px"] < 0.5 and r["median_reproj_after_px"] < 0.5 * r["median_reproj_before_px"]
+
+
+def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
+    import json
+    import sys
+
+    from pipelines.cli import main as vo_main
+    from vo.synth import write_tum_layout
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from rrd_rows import read_rows, with_component
+
+    write_tum_layout(walk, tmp_path / "seq")
+    rrd = tmp_path / "x.rrd"
+    assert vo_main(["run", str(tmp_path / "seq"), "--frontend", "oracle", "--refine", "ba", "--out",
+                    str(tmp_path / "o"), "--save", str(rrd), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["refine"]["windows"] == summary["windows"]
+    # Exact initial values move only by what the tracks' noise lets drift through the chain of windows.
+    assert summary["metrics"]["ate"]["percent_of_path"] < 0.5
+    rows = read_rows(rrd)
+    before = [r["Scalars:scalars"][0] for r in with_component(rows["/metrics/refine/reproj_before_px"],
+                                                               "Scalars:scalars")]
+    after = [r["Scalars:scalars"][0] for r in with_component(rows["/metrics/refine/reproj_after_px"],
+                                                              "Scalars:scalars")]
+    assert len(before) == len(after) == summary["windows"]
+    assert all(a <= b + 1e-9 for a, b in zip(after, before, strict=True))

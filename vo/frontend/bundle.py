@@ -37,7 +37,8 @@ class BundleConfig:
     huber_k: float = 1.345  # in sigmas
     min_views: int = 3
     max_landmarks: int = 300  # the longest tracks
-    max_init_error_px: float = 3.0  # triangulated landmarks reprojecting worse than this are left out
+    max_init_error_px: float = 3.0
+    min_landmarks: int = 50  # triangulated landmarks reprojecting worse than this are left out
     max_iterations: int = 8  # per pass
     relative_tolerance: float = 1e-4
     outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
@@ -167,6 +168,9 @@ class BundleAdjustedEstimator:
         tracks = tracks[: c.max_landmarks]
         X, worst = triangulate_tracks(K, T_cam_from_ref, tracks)
         good = np.flatnonzero(worst < c.max_init_error_px)
+        if len(good) < c.min_landmarks:  # rough initial poses (a network's): the better-fitting half instead
+            finite = np.flatnonzero(np.isfinite(worst))
+            good = finite[np.argsort(worst[finite])[: max(len(finite) // 2, min(len(finite), c.min_landmarks))]]
         stats = {"landmarks": float(len(good)), "fixed_frames": float(len(fixed))}
         if len(good) < 20:
             stats.update(reproj_before_px=float("nan"), reproj_after_px=float("nan"))
@@ -187,7 +191,7 @@ class BundleAdjustedEstimator:
                 fixed = [0]
                 graph.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), tight))
             graph.add(gtsam.PriorFactorPose3(_X(len(ids) - 1), gtsam.Pose3(T_init[-1]),
-                                             gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.01] * 3])))
+                                             gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.05] * 3])))
         priors = gtsam.NonlinearFactorGraph(graph)
         obs_all = []
         for j in good:
@@ -239,7 +243,7 @@ class BundleAdjustedEstimator:
 
     def summary(self) -> dict:
         """Medians over the refined windows: reprojection error before and after (px), landmarks, time (ms)."""
-        if not self.windows:
+        if not self.windows or all(np.isnan(w["reproj_before_px"]) for w in self.windows):
             return {"windows": 0}
         keys = ("reproj_before_px", "reproj_after_px", "landmarks", "time_ms")
         med = {k: float(np.nanmedian([w[k] for w in self.windows])) for k in keys}
