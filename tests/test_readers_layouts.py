@@ -146,6 +146,8 @@ def test_seven_scenes_bad_inputs(tmp_path, rng, caplog):
     (seq / "frame-000001.pose.txt").write_text("-inf -inf -inf -inf\n" * 4)
     reader = open_sequence(seq)
     assert sorted(reader.ground_truth) == [0, 2] and "not finite" in caplog.text  # lost tracking: no GT
+    assert reader.warnings == [f"{seq}: 1 pose files are not finite (lost tracking): those frames have no ground "
+                               "truth"]
     (seq / "frame-000002.pose.txt").unlink()
     assert sorted(open_sequence(seq).ground_truth) == [0]
     (seq / "frame-000000.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
@@ -220,6 +222,18 @@ def test_colmap_camera_models_and_bad_inputs(tmp_path, rng):
         open_sequence(tmp_path / "b")
     assert_names(err, images_bin)
 
+    write_colmap(tmp_path / "p", rng)
+    cams = tmp_path / "p" / "sparse" / "0" / "cameras.txt"
+    cams.write_text("1 PINHOLE 64 48 50 52 32\n")
+    with pytest.raises(InputError, match="line 1: PINHOLE has 4 parameters, got 3") as err:
+        open_sequence(tmp_path / "p")
+    assert_names(err, cams)
+    cams.write_text("1 PINHOLE 64 48 50 52 32 24\n2 PINHOLE 64 48 60 52 32 24\n")
+    lines = (cams.parent / "images.txt").read_text().replace(" 1 frame2.jpg", " 2 frame2.jpg")
+    (cams.parent / "images.txt").write_text(lines)
+    with pytest.raises(InputError, match="another camera than frame1.jpg"):
+        open_sequence(tmp_path / "p")
+
     write_colmap(tmp_path / "m", rng)
     (tmp_path / "m" / "images" / "frame3.jpg").unlink()
     with pytest.raises(InputError, match="image frame3.jpg of the model is not in images/"):
@@ -240,6 +254,10 @@ def test_detect_new_layouts(tmp_path, rng):
     write_seven_scenes(tmp_path / "s", rng, n=1)
     write_colmap(tmp_path / "c", rng, n=1)
     assert {d: detect_format(tmp_path / d).value for d in "nsc"} == {"n": "nerf", "s": "7scenes", "c": "colmap"}
+    write_seven_scenes(tmp_path / "chess" / "seq-02", rng, n=1)
+    write_seven_scenes(tmp_path / "chess" / "seq-01", rng, n=1)
+    with pytest.raises(InputError, match=r"a 7-Scenes scene: pass one of its sequences \(seq-01, seq-02\)"):
+        open_sequence(tmp_path / "chess")
     (tmp_path / "e").mkdir()
     with pytest.raises(InputError, match="transforms_train.json, cam_traj_truth.txt, sparse/"):
         detect_format(tmp_path / "e")
@@ -260,3 +278,92 @@ def test_vo_run_on_each_layout_without_flags(tmp_path, rng):
         summary = json.loads((out / "summary.json").read_text())
         assert summary["format"] == name and summary["frames"] == 8
         assert summary["metrics"]["ate"]["rmse"] < 1e-6
+
+
+# --------------------------------------------------------------------------------------------- no intrinsics file
+
+
+def write_jpegs(folder: Path, rng, exif_ifd: dict | None, n=3) -> None:
+    from PIL import Image
+
+    folder.mkdir(parents=True)
+    for k in range(n):
+        im = Image.fromarray(textured(rng))
+        exif = Image.Exif()
+        if exif_ifd:
+            exif.get_ifd(0x8769).update(exif_ifd)
+        im.save(folder / f"img{k}.jpg", exif=exif)
+
+
+def test_exif_focal_length_and_fov(tmp_path, rng, caplog):
+    write_jpegs(tmp_path / "f35", rng, {0xA405: 28})  # FocalLengthIn35mmFilm
+    reader = open_sequence(tmp_path / "f35")
+    K = reader.intrinsics
+    assert K.fx == K.fy == pytest.approx(28 * W / 36, abs=1e-12) and (K.cx, K.cy) == ((W - 1) / 2, (H - 1) / 2)
+    assert "EXIF" in caplog.text and "28 mm (35 mm equivalent)" in caplog.text
+    assert len(reader.warnings) == 1 and "28 mm (35 mm equivalent)" in reader.warnings[0]  # kept for the summary
+    write_jpegs(tmp_path / "plane", rng, {0x920A: 4.2, 0xA20E: 2000.0, 0xA210: 3})  # 2000 px per cm
+    assert open_sequence(tmp_path / "plane").intrinsics.fx == pytest.approx(4.2 * 2000 / 10, abs=1e-9)
+
+    reader = open_sequence(tmp_path / "f35", fov_deg=90.0)  # an explicit field of view wins over EXIF
+    assert reader.intrinsics.fx == pytest.approx(W / 2, abs=1e-12)
+    write_yaml(tmp_path / "f35" / "intrinsics.yaml", {"fx": 40.0, "fy": 40.0, "cx": 30.0, "cy": 20.0})
+    assert open_sequence(tmp_path / "f35").intrinsics.fx == 40.0  # a file wins over EXIF
+    with pytest.raises(ConfigError, match="--intrinsics or --fov, not both"):
+        open_sequence(tmp_path / "f35", fov_deg=60.0, intrinsics=tmp_path / "f35" / "intrinsics.yaml")
+    with pytest.raises(ConfigError, match=r"--fov must be .* in \(0, 180\)"):
+        open_sequence(tmp_path / "f35", fov_deg=180.0)
+
+
+def test_no_intrinsics_at_all_names_both_options(tmp_path, rng):
+    write_jpegs(tmp_path / "plain", rng, None)
+    with pytest.raises(InputError, match="no EXIF focal length") as err:
+        open_sequence(tmp_path / "plain")
+    assert "--intrinsics FILE" in str(err.value) and "--fov DEG" in str(err.value)
+    assert_names(err, tmp_path / "plain")
+    proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", str(tmp_path / "plain"), "--no-record",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--fov DEG" in proc.stderr
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (W, H))
+    for _ in range(3):
+        writer.write(textured(rng))
+    writer.release()
+    with pytest.raises(InputError, match="beside the video, or pass --intrinsics FILE"):
+        open_sequence(video)
+    assert open_sequence(video, fov_deg=60.0).intrinsics.fx == pytest.approx(W / 2 / np.tan(np.pi / 6), abs=1e-9)
+
+
+def test_vo_run_with_no_flag_at_all(tmp_path, rng):
+    """``vo run PATH`` alone (network front-end, shipped checkpoint, default outputs under the current folder)."""
+    import os
+
+    write_seven_scenes(tmp_path / "data" / "office" / "seq-01", rng, n=8)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", "data/office/seq-01"], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = next((tmp_path / "runs").iterdir())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["format"] == "7scenes" and summary["frames"] == 8 and "metrics" in summary
+    assert len(list((tmp_path / "recordings").glob("office-seq-01-*.rrd"))) == 1
+
+
+def test_exif_guess_is_in_the_summary(tmp_path, rng):
+    from PIL import Image
+
+    from vo.api import run_vo
+    from vo.synth import SceneKind, SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=10, width=160, height=120, seed=4))
+    (tmp_path / "photos").mkdir()
+    for k, image in enumerate(seq.images):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = 35
+        Image.fromarray(image).save(tmp_path / "photos" / f"p{k}.jpg", exif=exif, quality=95)
+    from vo.odometry import KeyframePolicy, OdometryConfig
+
+    run = run_vo(tmp_path / "photos", "opencv", odometry=OdometryConfig(keyframes=KeyframePolicy.ALL),
+                 out_dir=tmp_path / "out", record=False)
+    assert any("EXIF" in w and "35 mm (35 mm equivalent)" in w for w in run.summary["warnings"])

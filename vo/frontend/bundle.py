@@ -25,7 +25,7 @@ import numpy as np
 
 from vo.frames import Frame
 from vo.frontend.tracks import KLTTracker, TrackerConfig
-from vo.geometry import se3_inverse
+from vo.geometry import se3_inverse, umeyama_alignment
 from vo.odometry import WindowEstimate, WindowQuality
 
 log = logging.getLogger(__name__)
@@ -111,6 +111,13 @@ class BundleAdjustedEstimator:
         refined, stats = self._adjust(frames, np.asarray(est.T_win_from_cam, np.float64))
         stats["time_ms"] = 1000.0 * (time.perf_counter() - t0)
         if refined is not None:
+            if est.landmarks is not None and len(est.landmarks.ids):
+                # The estimator's points follow its poses into the adjusted frame (a similarity on the centres).
+                try:
+                    sim = umeyama_alignment(est.T_win_from_cam[:, :3, 3], refined[:, :3, 3])
+                    est.landmarks.points_win = sim.scale * est.landmarks.points_win @ sim.R.T + sim.t
+                except ValueError:
+                    est.landmarks = None
             est.T_win_from_cam = refined
         self.windows.append(stats)
         est.refine = {k: float(v) for k, v in stats.items()}

@@ -32,7 +32,7 @@ from vo.frontend.geometry import (
 )
 from vo.frontend.tracks import FeatureKind, TrackerConfig, make_tracker
 from vo.geometry import geodesic_angle_deg, se3_from_Rt, se3_inverse
-from vo.odometry import WindowEstimate, WindowQuality
+from vo.odometry import WindowEstimate, WindowLandmarks, WindowQuality
 
 log = logging.getLogger(__name__)
 
@@ -138,10 +138,10 @@ class TrackWindowEstimator:
                            for T in self._planar_alternatives(pa[inl], pb[inl], K, fit.T_b_from_a)]
         best = None
         for T_ref in candidates:  # the candidate the window's other frames place against best
-            poses, err = self._place_frames(ids, ref, T_ref, track_ids[inl], pa[inl], pb[inl], K, size)
-            if best is None or err < best[1]:
-                best = (poses, err)
-        T_cam_from_win = best[0]
+            placed = self._place_frames(ids, ref, T_ref, track_ids[inl], pa[inl], pb[inl], K, size)
+            if best is None or placed[1] < best[1]:
+                best = placed
+        T_cam_from_win, _, points, point_ids = best
         warnings = []
         missing = [k for k in range(n) if T_cam_from_win[k] is None]
         if missing:
@@ -149,7 +149,24 @@ class TrackWindowEstimator:
             log.info(warnings[-1])
             _fill_missing(T_cam_from_win)
         T_win_from_cam = np.stack([se3_inverse(T) for T in T_cam_from_win])
-        return WindowEstimate(ids, T_win_from_cam, warnings=warnings)
+        return WindowEstimate(ids, T_win_from_cam, warnings=warnings,
+                              landmarks=self._landmarks(frames, point_ids, points))
+
+    def _landmarks(self, frames: list[Frame], point_ids: np.ndarray, points: np.ndarray) -> WindowLandmarks:
+        """The window's triangulated tracks (window frame = frame 0's camera), their colours in frame 0 and
+        their observations in every frame of the window."""
+        tid, pts = self.tracks.observations(frames[0].index)
+        _, kp, kt = np.intersect1d(point_ids, tid, assume_unique=True, return_indices=True)
+        image = frames[0].image
+        uv = np.clip(np.rint(pts[kt]).astype(int), 0, [image.shape[1] - 1, image.shape[0] - 1])
+        colors = image[uv[:, 1], uv[:, 0]].reshape(-1, 3).astype(np.uint8) if image.ndim == 3 else \
+            np.repeat(image[uv[:, 1], uv[:, 0]][:, None], 3, axis=1).astype(np.uint8)
+        observations = {}
+        for f in frames:
+            ids_f, pts_f = self.tracks.observations(f.index)
+            _, a, b = np.intersect1d(ids_f, point_ids[kp], assume_unique=True, return_indices=True)
+            observations[f.index] = (ids_f[a], pts_f[a])
+        return WindowLandmarks(point_ids[kp], points[kp], colors, observations)
 
     def _planar_alternatives(self, pa, pb, K, T_two_view) -> list[np.ndarray]:
         """The homography's other solution(s) when a plane explains the tracks, else nothing.
@@ -163,9 +180,10 @@ class TrackWindowEstimator:
         return [T for T, _ in _plane_solutions(H, K, pa, pb)
                 if geodesic_angle_deg(T[:3, :3], T_two_view[:3, :3]) > 0.5]
 
-    def _place_frames(self, ids, ref, T_ref, track_ids, pa, pb, K, size) -> tuple[list, float]:
-        """Poses ``T_cam_from_win`` of the window (None where PnP fails) from the reference pair's pose, and the
-        median over the other frames of their median reprojection error (px; inf when none is placed)."""
+    def _place_frames(self, ids, ref, T_ref, track_ids, pa, pb, K, size):
+        """Poses ``T_cam_from_win`` of the window (None where PnP fails) from the reference pair's pose; the
+        median over the other frames of their median reprojection error (px; inf when none is placed); the
+        triangulated points ``(L, 3)`` in the window frame and their track ids ``(L,)``."""
         X, ok = triangulate(K, T_ref, pa, pb)
         points, point_ids = X[ok], track_ids[ok]
         poses: list[np.ndarray | None] = [None] * len(ids)
@@ -178,7 +196,7 @@ class TrackWindowEstimator:
             if placed is not None:
                 poses[k], e = placed
                 errors.append(e)
-        return poses, float(np.median(errors)) if errors else np.inf
+        return poses, float(np.median(errors)) if errors else np.inf, points, point_ids
 
     def _pnp(self, index: int, points: np.ndarray, point_ids: np.ndarray, K: np.ndarray,
              size) -> tuple[np.ndarray, float] | None:

@@ -83,6 +83,8 @@ class OpenOptions:
             raise ConfigError(f"stride must be an integer >= 1, got {self.stride!r}")
         if not (math.isfinite(self.max_time_diff) and self.max_time_diff > 0):
             raise ConfigError(f"max_time_diff must be a positive number of seconds, got {self.max_time_diff!r}")
+        if self.fov_deg is not None and self.intrinsics is not None:
+            raise ConfigError("give --intrinsics or --fov, not both")
         if self.fov_deg is not None and not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 180):
             raise ConfigError(f"--fov must be a horizontal field of view in degrees in (0, 180), got {self.fov_deg!r}")
 
@@ -135,6 +137,7 @@ class SequenceReader(ABC):
             else intrinsics
         )
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self.warnings: list[str] = []  # what the reader had to guess or drop (the run's summary lists them)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -203,6 +206,14 @@ def select_indices(n: int, options: OpenOptions, source: Path) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- images
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()`` that is False, not an error, for names the OS rejects (too long, NUL bytes)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def natural_key(name: str) -> list:
