@@ -138,10 +138,11 @@ def evaluate_pairs(pairs_file: str | Path, predictors: list[Predictor], images_d
 def evaluate_pairs_checkpoint(source: str, checkpoint: str | Path | None = None, *,
                               baseline_checkpoint: str | Path | None = None, no_motion: bool = False,
                               images_dir: str | Path | None = None, device: str | None = None,
-                              progress: bool = False) -> TwoViewResult:
-    """``source`` is ``pairs:FILE``; the method rows are those of :func:`models.evaluation.evaluate_checkpoint`."""
+                              progress: bool = False, **rows) -> TwoViewResult:
+    """``source`` is ``pairs:FILE``; the method rows are those of :func:`models.evaluation.evaluate_checkpoint`
+    (``rows``: the further reference rows :func:`models.evaluation.build_predictors` offers)."""
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    predictors, description, _ = build_predictors(checkpoint, baseline_checkpoint, no_motion, device)
+    predictors, description, _ = build_predictors(checkpoint, baseline_checkpoint, no_motion, device, **rows)
     path = Path(source.removeprefix(PAIRS_PREFIX))
     description["data"] = {"pairs": str(path), "images": str(images_dir or path.parent)}
     return evaluate_pairs(path, predictors, images_dir, progress=progress, description=description)
