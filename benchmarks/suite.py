@@ -452,7 +452,9 @@ def run_suite(settings: Settings, out: Path, log=print) -> Path:
 def report(settings, info, ev, vo, net, graph, rec, mem, seconds) -> str:
     r = settings.repeats
     L = ["# Benchmarks", "",
-         f"Written by `vo bench{' --quick' if settings.quick else ''}` in {seconds:.0f} s. Every timing is the median "
+         f"Written by `vo bench{' --quick' if settings.quick else ''}"
+         f"{' --sequences ' + ' '.join(settings.sequences) if settings.sequences else ''}` in {seconds:.0f} s. "
+         f"Every timing is the median "
          f"of {r} runs (where a table has a runs column, of that many); methods compared in one table ran one after "
          "the other in each repeat. Accuracy figures are deterministic (seeded) and medians of the same runs.", "",
          "## Machine", "",
