@@ -37,15 +37,17 @@ def relative_pose(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tup
                   max_iterations: int = 1000) -> PoseFit | None:
     """Relative pose from ``(M, 2)`` pixel matches, or None (fewer than 8 inliers, degenerate samples).
 
-    ``max_iterations`` caps PoseLib's LO-RANSAC (its default, 100 000, costs tens of ms on clean tracks for
-    nothing; OpenCV's estimators keep their own settings)."""
+    PoseLib's LO-RANSAC stops between 20 and ``max_iterations`` iterations by its confidence test (its own
+    defaults, at least 1000 and at most 100 000, cost 50–70 ms a pair on clean tracks for the same pose);
+    OpenCV's estimators keep their own settings."""
     if len(pts_a) < 8:
         return None
     if solver is GeometrySolver.POSELIB:
         import poselib
 
         cam = _camera(K, *size)
-        pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, {"max_epipolar_error": threshold_px, "max_iterations": max_iterations}, {})
+        ransac = {"max_epipolar_error": threshold_px, "max_iterations": max_iterations, "min_iterations": 20}
+        pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, ransac, {})
         inl = np.asarray(info["inliers"], bool)
         if inl.sum() < 8:
             return None
@@ -87,7 +89,8 @@ def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: t
 
         pose, info = poselib.estimate_absolute_pose(pts, points_3d, _camera(K, *size),
                                                     {"max_reproj_error": threshold_px,
-                                                     "max_iterations": max_iterations}, {})
+                                                     "max_iterations": max_iterations, "min_iterations": 20},
+                                                    {})
         inl = np.asarray(info["inliers"], bool)
         return PoseFit(se3_from_Rt(pose.R, pose.t), inl) if inl.sum() >= 6 else None
     ok, rvec, tvec, idx = cv2.solvePnPRansac(points_3d, pts, K, None, reprojectionError=threshold_px,
