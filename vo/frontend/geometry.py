@@ -34,19 +34,19 @@ def _camera(K: np.ndarray, width: int, height: int) -> dict:
 
 def relative_pose(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: tuple[int, int],
                   solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 1.0,
-                  max_iterations: int = 1000) -> PoseFit | None:
+                  min_iterations: int = 1000, max_iterations: int = 100_000) -> PoseFit | None:
     """Relative pose from ``(M, 2)`` pixel matches, or None (fewer than 8 inliers, degenerate samples).
 
-    PoseLib's LO-RANSAC stops between 20 and ``max_iterations`` iterations by its confidence test (its own
-    defaults, at least 1000 and at most 100 000, cost 50–70 ms a pair on clean tracks for the same pose);
-    OpenCV's estimators keep their own settings."""
+    PoseLib's LO-RANSAC runs between ``min_iterations`` and ``max_iterations`` (its defaults), stopping by its
+    confidence test in between; OpenCV's estimators keep their own settings."""
     if len(pts_a) < 8:
         return None
     if solver is GeometrySolver.POSELIB:
         import poselib
 
         cam = _camera(K, *size)
-        ransac = {"max_epipolar_error": threshold_px, "max_iterations": max_iterations, "min_iterations": 20}
+        ransac = {"max_epipolar_error": threshold_px, "max_iterations": max_iterations,
+                  "min_iterations": min_iterations}
         pose, info = poselib.estimate_relative_pose(pts_a, pts_b, cam, cam, ransac, {})
         inl = np.asarray(info["inliers"], bool)
         if inl.sum() < 8:
@@ -80,7 +80,7 @@ def refine_relative(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, size: t
 
 def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
                   solver: GeometrySolver = GeometrySolver.POSELIB, threshold_px: float = 2.0,
-                  max_iterations: int = 1000) -> PoseFit | None:
+                  min_iterations: int = 1000, max_iterations: int = 100_000) -> PoseFit | None:
     """``T_cam_from_ref`` of a camera seeing ``points_3d`` ``(M, 3)`` (reference frame) at ``pts`` ``(M, 2)``."""
     if len(pts) < 6:
         return None
@@ -89,7 +89,8 @@ def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: t
 
         pose, info = poselib.estimate_absolute_pose(pts, points_3d, _camera(K, *size),
                                                     {"max_reproj_error": threshold_px,
-                                                     "max_iterations": max_iterations, "min_iterations": 20},
+                                                     "max_iterations": max_iterations,
+                                                     "min_iterations": min_iterations},
                                                     {})
         inl = np.asarray(info["inliers"], bool)
         return PoseFit(se3_from_Rt(pose.R, pose.t), inl) if inl.sum() >= 6 else None
