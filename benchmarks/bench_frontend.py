@@ -70,7 +70,7 @@ def main() -> None:
     p.add_argument("--sequences", nargs="*", default=None, help="names under --data (default: all)")
     p.add_argument("--synth", type=int, nargs="*", default=[1, 2, 3], help="seeds of synthetic walks")
     p.add_argument("--synth-frames", type=int, default=150)
-    p.add_argument("--configs", nargs="+", default=["klt", "klt/opencv", "orb", "sift"])
+    p.add_argument("--configs", nargs="+", default=["klt", "klt+ba", "klt/opencv", "orb", "sift"])
     p.add_argument("--baselines", nargs="+", default=["orb", "sift"])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", type=Path, default=None, help="also write the medians here")
