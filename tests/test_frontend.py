@@ -207,3 +207,26 @@ def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
                                                               "Scalars:scalars")]
     assert len(before) == len(after) == summary["windows"]
     assert all(a <= b + 1e-9 for a, b in zip(after, before, strict=True))
+
+
+def test_window_on_a_single_wall_is_posed_right():
+    # Tracks of 400 points on one wall seen by 8 cameras sliding and turning (0.2 px noise): the homography's
+    # twisted solution enters as a second candidate, and the window must still come out right.
+    rng = np.random.default_rng(2)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-4, 4, 400), rng.uniform(-3, 3, 400), np.full(400, 6.0)]  # the plane z = 6
+    T_world_from_cam = [se3_from_Rt(so3_exp(np.array([0.0, 0.02 * k, 0.01 * k])),
+                                    np.array([0.12 * k, 0.02 * k, 0.05 * k])) for k in range(8)]
+    est = TrackWindowEstimator(8, FeatureKind.KLT)
+    for k, T in enumerate(T_world_from_cam):
+        T_cam = se3_inverse(T)
+        x = (X @ T_cam[:3, :3].T + T_cam[:3, 3]) @ K.T
+        est.tracks.add(k, np.arange(400), x[:, :2] / x[:, 2:] + rng.normal(0, 0.2, (400, 2)))
+    est._last_index = 7  # the tracks above stand for the tracker's
+    frames = _frames(np.zeros((8, 480, 640, 3), np.uint8), K)
+    out = est.estimate(frames)
+    assert out.quality is WindowQuality.OK
+    for k in range(8):
+        assert geodesic_angle_deg(out.T_win_from_cam[k, :3, :3], T_world_from_cam[k][:3, :3]) < 0.3
+    r = ate(out.T_win_from_cam, np.stack(T_world_from_cam), Alignment.SIM3)
+    assert r.rmse / r.path_length < 0.02
