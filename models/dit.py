@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.config import DiTConfig
+from models.config import DiTConfig, ImageIndex
 from vo.rays import patch_centres_ndc
 
 IMAGE_INDEX_BASE = 10000.0
@@ -141,8 +141,10 @@ class RayDiT(nn.Module):
             rays_in = features.new_zeros(B, N, P, self.ray_channels)
         ndc = self.patch_ndc.to(features).expand(B, N, P, 2)
         x = self.input_proj(torch.cat([features, rays_in, ndc], dim=-1))  # (B, N, P, hidden)
-        image_pe = sinusoid_encoding(torch.arange(N, device=x.device), self.hidden, IMAGE_INDEX_BASE).to(x)
-        x = x + image_pe[None, :, None] + self.patch_pos.to(x)[None, None]
+        x = x + self.patch_pos.to(x)[None, None]
+        if self.cfg.image_index is ImageIndex.SINUSOID:
+            image_pe = sinusoid_encoding(torch.arange(N, device=x.device), self.hidden, IMAGE_INDEX_BASE).to(x)
+            x = x + image_pe[None, :, None]
         if timestep is None:
             timestep = x.new_full((B,), self.cfg.timestep)
         c = self.t_embedder(timestep)  # (B, hidden)

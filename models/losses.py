@@ -1,10 +1,12 @@
-"""Training losses (paper §3.3): L = w_ray·L_ray + w_geo·L_geo + w_render·L_render.
+"""Training losses (paper §3.3): L = w_ray·L_ray + w_geo·L_geo + w_render·L_render (+ w_flow·L_flow).
 
 * ``L_ray = (1/N_r) Σᵢ ‖r̂ᵢ − rᵢ‖²`` — squared error summed over the 6 components of each ray, divided by the
   number of rays (eq. 3; RayDiffusion's code averaged over every element instead).
 * ``L_geo = (1/N_C) Σ [SmoothL1(q̂, q) + SmoothL1(t̂, t)]`` — per camera, SmoothL1 summed over the quaternion
   and translation components (eq. 4). q and −q are the same rotation: the smaller of the two losses counts.
 * ``L_render = (1/N_R) Σ ‖Ĉ − C‖²`` over the sampled pixels (eq. 5), with the PSNR of the same pixels.
+* ``L_flow`` — ours, for models with cross-frame matching: SmoothL1 between each descriptor cell's matched
+  reference pixel and the ground truth (from the renderer's depth and poses), over the cells visible in both.
 
 Geometry of the targets (quaternions of the ground-truth poses) is computed in float64.
 """
@@ -17,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from models.config import LossConfig, ModelConfig
+from models.matching import flow_loss
 from models.network import RayTokenOutput
 from vo.geometry import quat_wxyz_from_rotmat
 
@@ -71,7 +74,9 @@ def compute_losses(out: RayTokenOutput, batch: dict[str, torch.Tensor], cfg: Los
     """All loss terms of one batch.
 
     ``batch``: ``"images"`` (B, N, 3, S, S), ``"K"`` (B, N, 3, 3), ``"T_world_from_cam"`` (B, N, 4, 4) normalised
-    ground truth, ``"rays"`` (B, N, P, 6) ground-truth rays. Returns ``"total"``, ``"ray"``, ``"geo"``
+    ground truth, ``"rays"`` (B, N, P, 6) ground-truth rays, optionally ``"match_uv"`` (B, N, C, 2) /
+    ``"match_valid"`` (B, N, C) ground-truth reference pixels of the descriptor cells. Returns ``"total"``,
+    ``"ray"``, ``"flow"``, ``"geo"``
     (``"geo_rot"``, ``"geo_trans"``), ``"render"`` and ``"psnr"`` (NaN when no pixels were rendered); terms a
     model does not have are 0.
     """
@@ -96,7 +101,13 @@ def compute_losses(out: RayTokenOutput, batch: dict[str, torch.Tensor], cfg: Los
     else:
         terms["render"] = zero
         terms["psnr"] = out.rays.new_tensor(math.nan)
+    if out.evidence is not None and "match_uv" in batch:
+        terms["flow"] = flow_loss(out.evidence, batch["match_uv"], batch["match_valid"])
+    else:
+        terms["flow"] = zero
     total = loss_cfg.ray_weight * terms["ray"] + loss_cfg.geo_weight * terms["geo"]
+    if loss_cfg.flow_weight > 0:
+        total = total + loss_cfg.flow_weight * terms["flow"]
     if loss_cfg.render_weight > 0:
         total = total + loss_cfg.render_weight * terms["render"]
     terms["total"] = total

@@ -22,6 +22,7 @@ from models.config import ModelConfig
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
+from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
 
@@ -44,6 +45,7 @@ class RayTokenOutput:
     T_world_from_cam: torch.Tensor | None = None  # (B, N, 4, 4) from the pose head
     render_uv: torch.Tensor | None = None  # (B, N, R, 2) integer pixel coordinates sampled for L_render
     render_rgb: torch.Tensor | None = None  # (B, N, R, 3) predicted colours at render_uv
+    evidence: MatchEvidence | None = None  # the cross-frame matching, when the model has it
 
     @property
     def directions(self) -> torch.Tensor:
@@ -72,7 +74,10 @@ class CameraRayTokenNet(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.encoder = build_encoder(cfg, load_weights=load_pretrained)
-        self.dit = RayDiT(cfg.dit, self.encoder.out_dim, cfg.grid_size)
+        self.matcher = (CrossFrameMatcher(cfg.matching, self.encoder.out_dim, cfg.image_size, cfg.grid_size)
+                        if cfg.matching.enabled else None)
+        token_dim = self.matcher.out_dim if self.matcher is not None else self.encoder.out_dim
+        self.dit = RayDiT(cfg.dit, token_dim, cfg.grid_size)
         branch_dim = cfg.dit.branch_hidden or cfg.dit.hidden
         self.ray_branches = RayBranches(cfg.dit.hidden, branch_dim, cfg.dit.branch_layers)
         self.pose_head = PoseHead(cfg.pose, branch_dim) if cfg.pose_head else None
@@ -127,10 +132,18 @@ class CameraRayTokenNet(nn.Module):
         else:
             with torch.no_grad():  # a frozen encoder needs no activations kept for backward
                 feats = self.encoder(images.flatten(0, 1))
-        feats = feats.flatten(2).transpose(1, 2).reshape(B, N, P, -1)  # (B, N, P, C), row-major patches
-        dit_features = self.dit(feats)  # (B, N, P, hidden)
+        evidence = None
+        if self.matcher is not None:
+            evidence = self.matcher(feats.reshape(B, N, *feats.shape[1:]), K)  # cells (B, N, 64, Hc, Wc) → tokens
+            d0 = evidence.initial_directions  # (B, N, P, 3)
+            dit_features = self.dit(evidence.tokens, torch.cat([d0, torch.zeros_like(d0)], dim=-1))
+        else:
+            feats = feats.flatten(2).transpose(1, 2).reshape(B, N, P, -1)  # (B, N, P, C), row-major patches
+            dit_features = self.dit(feats)  # (B, N, P, hidden)
         fd, d, fm, m = self.ray_branches(dit_features)
-        out = RayTokenOutput(torch.cat([d, m], dim=-1), dit_features, fd, fm)
+        if evidence is not None and cfg.matching.residual_rays:
+            d = d + evidence.initial_directions
+        out = RayTokenOutput(torch.cat([d, m], dim=-1), dit_features, fd, fm, evidence=evidence)
         if self.pose_head is not None:
             K_f = K.to(d)
             patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from models.config import ModelConfig, PoseBlock, get_preset
+from models.config import XFEAT_STRIDE, ModelConfig, PoseBlock, get_preset
 from models.data import DataOptions, DataSpec, SampleSpec, WindowBatches, build_sources, make_loader
 from models.data.windows import CropMode
 from vo.errors import CheckpointError, ConfigError
@@ -67,7 +67,7 @@ __all__ = [
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
-METRIC_COLUMNS = ("step", "total", "ray", "geo", "geo_rot", "geo_trans", "render", "psnr", "lr", "samples_per_s",
+METRIC_COLUMNS = ("step", "total", "ray", "flow", "geo", "geo_rot", "geo_trans", "render", "psnr", "lr", "samples_per_s",
                   "rot_err_head_deg", "rot_err_classical_deg", "num_frames", "time_s")
 # Options that define the stream of losses: taken from the checkpoint on resume unless given again.
 RUN_DEFINING = ("data", "object_ratio", "crop", "lr", "batch_size", "seed", "clip_grad")
@@ -175,7 +175,7 @@ def parameter_digest(model: torch.nn.Module) -> str:
     for name, t in model.state_dict().items():
         t = t.detach().cpu().contiguous()
         h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")  # 0-d too
     return h.hexdigest()
 
 
@@ -417,10 +417,12 @@ def _train(opts: TrainOptions, info: DistInfo, on_step) -> TrainResult:
             scaler.load_state_dict(meta["extra"]["scaler"])
 
     # Data: the stream restarts at the batch after the checkpoint's step.
+    with_matches = cfg.matching.enabled and cfg.loss.flow_weight > 0
     data_options = dataclasses.replace(opts.data_options or DataOptions(), object_ratio=run["object_ratio"],
-                                       crop=CropMode(run["crop"]))
+                                       crop=CropMode(run["crop"]), synthetic_depth=with_matches)
     sources = build_sources(list(run["data"]), cfg.image_size, data_options, frames_per_window=cfg.max_images)
-    spec = SampleSpec(cfg.image_size, cfg.grid_size, cfg.normalization, CropMode(run["crop"]))
+    spec = SampleSpec(cfg.image_size, cfg.grid_size, cfg.normalization, CropMode(run["crop"]),
+                      match_stride=XFEAT_STRIDE if with_matches else None)
     stream = WindowBatches(sources, spec, run["batch_size"], seed=run["seed"], rank=info.rank, start_batch=step0,
                            frames_per_window=cfg.max_images, num_frames=(2, cfg.max_images))
     loader = make_loader(stream, opts.workers, pin_memory=device.type == "cuda")
@@ -528,7 +530,7 @@ def _train(opts: TrainOptions, info: DistInfo, on_step) -> TrainResult:
                     sps = samples_per_step * steps_since_log / max(now - t_log, 1e-9)
                     t_log, steps_since_log = now, 0
                     head, classical = _rotation_errors(model, out, batch)
-                    keys = ("total", "ray", "geo", "geo_rot", "geo_trans", "render", "psnr")
+                    keys = ("total", "ray", "flow", "geo", "geo_rot", "geo_trans", "render", "psnr")
                     vec = torch.tensor([local[k] for k in keys] + [head, classical], dtype=torch.float64)
                     if info.enabled:
                         vec = vec.to(device)

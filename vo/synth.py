@@ -1010,11 +1010,13 @@ class SynthSequence:
 
 
 class SynthWindow(NamedTuple):
-    """A training window: ``images`` ``(N, S, S, 3)`` uint8, ``K`` ``(3, 3)``, ``T_world_from_cam`` ``(N, 4, 4)``."""
+    """A training window: ``images`` ``(N, S, S, 3)`` uint8, ``K`` ``(3, 3)``, ``T_world_from_cam`` ``(N, 4, 4)``,
+    ``depth`` ``(N, S, S)`` float32 z-depth when asked for."""
 
     images: np.ndarray
     K: np.ndarray
     T_world_from_cam: np.ndarray
+    depth: np.ndarray | None = None
 
 
 def _draw_fov(rng: np.random.Generator, fov_deg_range: tuple[float, float], fov_deg: float | None) -> float:
@@ -1048,23 +1050,43 @@ def generate_sequence(cfg: SynthConfig) -> SynthSequence:
 
 def sample_window(rng: np.random.Generator | int, kind: SceneKind | str, n_frames: int = 8, size: int = 128,
                   fov_deg_range: tuple[float, float] = (35.0, 65.0), stride_range: tuple[int, int] = (1, 6),
-                  fps: float = 30.0) -> SynthWindow:
+                  fps: float = 30.0, clip_frames: int | None = None, shuffle: bool = False,
+                  static: bool = False, depth: bool = False) -> SynthWindow:
     """One random window of ``n_frames`` square ``size``² views of a fresh random scene.
 
     ``OBJECT``: views at random phases of a noisy orbit (unordered, wide baselines, as CO3D training draws).
-    ``TRAJECTORY``: consecutive frames of a hand-held walk sub-sampled by a stride drawn from
-    ``stride_range`` (frames at ``fps``), so the step length and the turn per frame vary between windows.
+    ``TRAJECTORY``: frames of a hand-held walk sub-sampled by a stride drawn from ``stride_range`` (frames at
+    ``fps``); with ``clip_frames`` > ``n_frames`` the window's frames are drawn without replacement from a clip
+    that long, so the spacing between them varies too. ``shuffle`` puts the frames in random order (so the
+    first frame, the reference, is a random one). ``static``: ``n_frames`` copies of one view (no motion).
+    ``depth`` also returns the z-depth of every view.
     """
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     kind = SceneKind(kind)
     if n_frames < 1 or size < 8:
         raise ValueError(f"n_frames must be >= 1 and size >= 8, got {n_frames}, {size}")
+    clip = n_frames if clip_frames is None else int(clip_frames)
+    if clip < n_frames:
+        raise ValueError(f"clip_frames ({clip}) must be >= n_frames ({n_frames})")
     fov = _draw_fov(rng, fov_deg_range, None)
     K = _intrinsics(size, size, fov)
     stride = int(rng.integers(stride_range[0], stride_range[1] + 1))
-    phases = rng.random(n_frames) if kind is SceneKind.OBJECT else None
-    scene, T = _build(rng, kind, fov, 1.0, n_frames, phases, stride / fps)
-    return SynthWindow(render_views(scene, K, T, size, size), K, T)
+    phases = rng.random(clip) if kind is SceneKind.OBJECT else None
+    scene, T = _build(rng, kind, fov, 1.0, clip, phases, stride / fps)
+    if clip > n_frames:
+        pick = np.sort(rng.choice(clip, size=n_frames, replace=False))
+        T = T[pick]
+    if static:
+        T = np.repeat(T[int(rng.integers(len(T)))][None], n_frames, axis=0)
+    if shuffle:
+        T = T[rng.permutation(n_frames)]
+    if static:  # render the view once
+        image, z = _render(scene, K, T[0], size, size, with_depth=depth)
+        images = np.repeat(image[None], n_frames, axis=0)
+        z = None if z is None else np.repeat(z[None], n_frames, axis=0)
+    else:
+        images, z = _render(scene, K, T, size, size, with_depth=depth)
+    return SynthWindow(images, K, T, z)
 
 
 _FRAME_PNG = re.compile(r"^[0-9]{6}\.png$")

@@ -78,6 +78,7 @@ class DataOptions:
     co3d_filters: Co3dFilters = field(default_factory=Co3dFilters)
     max_stride: int = 4
     cache_max_side: int | None = None
+    synthetic_depth: bool = False  # render depth for ground-truth correspondences (the flow loss)
 
     def to_dict(self) -> dict:
         cats = self.co3d_categories
@@ -85,7 +86,7 @@ class DataOptions:
                 "co3d_categories": cats if cats is None or isinstance(cats, str) else list(cats),
                 "co3d_subset": self.co3d_subset,
                 "co3d_filters": self.co3d_filters.to_dict(), "max_stride": self.max_stride,
-                "cache_max_side": self.cache_max_side}
+                "cache_max_side": self.cache_max_side, "synthetic_depth": self.synthetic_depth}
 
 
 def build_source(spec: DataSpec | str, image_size: int, options: DataOptions | None = None,
@@ -98,7 +99,7 @@ def build_source(spec: DataSpec | str, image_size: int, options: DataOptions | N
         if spec.arg is not None:
             raise ConfigError(f"training data {spec}: synthetic windows are drawn on the fly, "
                               "without a seed range")
-        return SyntheticSource(image_size, options.object_ratio)
+        return SyntheticSource(image_size, options.object_ratio, depth=options.synthetic_depth)
     if spec.kind is DataKind.CO3D:
         filters = dataclasses.replace(options.co3d_filters, min_frames=frames_per_window)
         cats = options.co3d_categories or "seen"

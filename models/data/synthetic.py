@@ -19,27 +19,50 @@ __all__ = ["SyntheticScene", "SyntheticSource", "synthetic_scenes"]
 
 @dataclass
 class SyntheticSource:
-    """Windows of ``image_size``² views: an object orbit with probability ``object_ratio``, else a walk."""
+    """Windows of ``image_size``² views: an object orbit with probability ``object_ratio``, else a walk.
+
+    Windows carry no order a network could learn instead of looking (the slot-mean shortcut): with ``shuffle``
+    the frames come in random order, so the reference (frame 0) is a random frame and time runs either way;
+    walk frames are drawn from clips of up to ``max_clip_ratio`` × the window's length with strides in
+    ``stride_range`` (a few pixels between frames up to wide baselines); a ``static_ratio`` share of windows are
+    copies of one view (identity target). ``depth`` renders z-depth too (for ground-truth correspondences).
+    """
 
     image_size: int
     object_ratio: float = 0.5
+    shuffle: bool = True
+    static_ratio: float = 0.05
+    max_clip_ratio: float = 3.0
+    stride_range: tuple[int, int] = (1, 8)
+    depth: bool = False
     name: str = "synthetic"
 
     def __post_init__(self):
         if not 0.0 <= self.object_ratio <= 1.0:
             raise ConfigError(f"object_ratio must be in [0, 1], got {self.object_ratio}")
+        if not 0.0 <= self.static_ratio <= 1.0:
+            raise ConfigError(f"static_ratio must be in [0, 1], got {self.static_ratio}")
+        if self.max_clip_ratio < 1.0 or not 1 <= self.stride_range[0] <= self.stride_range[1]:
+            raise ConfigError(f"max_clip_ratio must be >= 1 and stride_range a range of positive ints, got "
+                              f"{self.max_clip_ratio}, {self.stride_range}")
 
     def sample(self, rng: np.random.Generator, num_frames: int) -> Window:
         from vo.synth import SceneKind, sample_window
 
         kind = SceneKind.OBJECT if rng.random() < self.object_ratio else SceneKind.TRAJECTORY
+        static = bool(rng.random() < self.static_ratio)
+        clip = int(rng.integers(num_frames, int(num_frames * self.max_clip_ratio) + 1))
         seed = int(rng.integers(2**63 - 1))
-        w = sample_window(seed, kind, n_frames=num_frames, size=self.image_size)
+        w = sample_window(seed, kind, n_frames=num_frames, size=self.image_size, stride_range=self.stride_range,
+                          clip_frames=clip, shuffle=self.shuffle, static=static, depth=self.depth)
         return Window(list(w.images), w.K, w.T_world_from_cam, None, name=f"synthetic-{kind.value}-{seed}",
-                      category=f"synthetic_{kind.value}", augment=False)
+                      category=f"synthetic_{kind.value}", augment=False,
+                      depth=None if w.depth is None else list(w.depth))
 
     def describe(self) -> dict:
-        return {"name": self.name, "object_ratio": self.object_ratio, "image_size": self.image_size}
+        return {"name": self.name, "object_ratio": self.object_ratio, "image_size": self.image_size,
+                "shuffle": self.shuffle, "static_ratio": self.static_ratio, "max_clip_ratio": self.max_clip_ratio,
+                "stride_range": list(self.stride_range), "depth": self.depth}
 
 
 class SyntheticScene:

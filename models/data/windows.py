@@ -81,7 +81,8 @@ class Window:
     ``images``: F arrays ``(H_i, W_i, 3)`` uint8 RGB (sizes may differ); ``K`` ``(F, 3, 3)`` pixels of each image;
     ``T_world_from_cam`` ``(F, 4, 4)`` ground truth (OpenCV axes); ``bboxes`` ``(F, 4)`` object boxes
     ``(x0, y0, x1, y1)`` in edge coordinates, or ``None``; ``augment=False`` turns crop jitter off (sources
-    rendered at the model size with random intrinsics need none).
+    rendered at the model size with random intrinsics need none); ``depth``: F z-depth maps ``(H_i, W_i)``
+    (metres, 0 or inf = none), from which ground-truth correspondences are computed.
     """
 
     images: list[np.ndarray]
@@ -91,6 +92,7 @@ class Window:
     name: str = ""
     category: str = ""
     augment: bool = True
+    depth: list[np.ndarray] | None = None
 
     def __post_init__(self):
         F = len(self.images)
@@ -121,6 +123,7 @@ class SampleSpec:
     normalization: Normalization
     crop: CropMode = CropMode.PAD
     jitter: Jitter | None = None
+    match_stride: int | None = None  # cell size of ground-truth correspondences (windows with depth only)
 
     @property
     def effective_jitter(self) -> Jitter:
@@ -223,26 +226,75 @@ def prepare_window(window: Window, spec: SampleSpec,
     T_norm, _ = normalize_cameras(window.T_world_from_cam, Normalization(spec.normalization))
     uv = patch_centres_px(G, S)  # (P, 2)
     rays = rays_from_cameras(K_out, T_norm, uv)  # (F, P, 6)
-    return {
+    sample = {
         "images": images,
         "K": K_out.astype(np.float32),
         "T_world_from_cam": T_norm.astype(np.float32),
         "rays": rays.astype(np.float32),
     }
+    if spec.match_stride is not None and window.depth is not None:
+        if not jitter.is_identity or any(d.shape != (S, S) for d in window.depth):
+            raise ConfigError("ground-truth correspondences need depth at the model's input size, without crop jitter")
+        sample["match_uv"], sample["match_valid"] = reference_matches(
+            np.stack(window.depth), K_out, window.T_world_from_cam, spec.match_stride)
+    return sample
+
+
+def reference_matches(depth: np.ndarray, K: np.ndarray, T_world_from_cam: np.ndarray, stride: int,
+                      rel_tol: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth reference pixel of every ``stride``-pixel cell centre of every frame.
+
+    ``depth`` ``(F, S, S)`` z-depth, ``K`` ``(F, 3, 3)``, ``T_world_from_cam`` ``(F, 4, 4)``; frame 0 is the
+    reference. Each cell centre is unprojected with its (bilinear) depth, moved into the reference camera and
+    projected. Valid where the depth is finite and positive, the point lands inside the reference image in front
+    of it, and the reference sees that point (its depth there agrees within ``rel_tol``: not occluded).
+    Returns ``match_uv`` ``(F, C, 2)`` float32 pixels and ``valid`` ``(F, C)`` float32, C = (S/stride)².
+    """
+    from models.matching import cell_centres_px
+
+    F_, S = depth.shape[0], depth.shape[1]
+    uv = cell_centres_px(S // stride, stride).numpy()  # (C, 2)
+    # Bilinear depth at the cell centres (they lie between pixels); any invalid neighbour invalidates.
+    u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    au, av = uv[:, 0] - u0, uv[:, 1] - v0
+    u1, v1 = np.minimum(u0 + 1, S - 1), np.minimum(v0 + 1, S - 1)
+    d = depth.astype(np.float64)
+    z = ((1 - au) * (1 - av) * d[:, v0, u0] + au * (1 - av) * d[:, v0, u1]
+         + (1 - au) * av * d[:, v1, u0] + au * av * d[:, v1, u1])  # (F, C)
+    ok = np.isfinite(z) & (z > 0)
+    ok &= np.isfinite(d[:, v0, u0]) & np.isfinite(d[:, v1, u1]) & (d[:, v0, u0] > 0) & (d[:, v1, u1] > 0)
+    z = np.where(ok, z, 1.0)
+    rays = np.einsum("fij,cj->fci", np.linalg.inv(K), np.concatenate([uv, np.ones((len(uv), 1))], axis=1))
+    X_cam = rays * z[..., None]  # (F, C, 3)
+    T_ref_from_cam = np.linalg.inv(T_world_from_cam[0])[None] @ T_world_from_cam  # (F, 4, 4)
+    X_ref = np.einsum("fij,fcj->fci", T_ref_from_cam[:, :3, :3], X_cam) + T_ref_from_cam[:, None, :3, 3]
+    zr = X_ref[..., 2]
+    ok &= zr > 1e-6
+    p = np.einsum("ij,fcj->fci", K[0], X_ref / np.where(zr > 1e-6, zr, 1.0)[..., None])[..., :2]
+    inside = (p[..., 0] >= -0.5) & (p[..., 0] <= S - 0.5) & (p[..., 1] >= -0.5) & (p[..., 1] <= S - 0.5)
+    ok &= inside
+    pu = np.clip(np.rint(p[..., 0]).astype(int), 0, S - 1)
+    pv = np.clip(np.rint(p[..., 1]).astype(int), 0, S - 1)
+    z_seen = d[0][pv, pu]
+    ok &= np.isfinite(z_seen) & (np.abs(z_seen - zr) <= rel_tol * np.maximum(zr, 1e-6))
+    return p.astype(np.float32), ok.astype(np.float32)
 
 
 SAMPLE_KEYS = ("images", "K", "T_world_from_cam", "rays")
+OPTIONAL_KEYS = ("match_uv", "match_valid")
 
 
 def collate(samples: list[dict[str, np.ndarray]], num_frames: int) -> dict[str, torch.Tensor]:
     """Stack samples into a batch, each truncated to its first ``num_frames`` frames.
 
     ``images`` ``(B, N, 3, S, S)``, ``K`` ``(B, N, 3, 3)``, ``T_world_from_cam`` ``(B, N, 4, 4)``, ``rays``
-    ``(B, N, P, 6)``, float32 tensors.
+    ``(B, N, P, 6)``, float32 tensors; ``match_uv`` ``(B, N, C, 2)`` / ``match_valid`` ``(B, N, C)`` when every
+    sample has them.
     """
     if not samples:
         raise ValueError("samples is empty")
     have = min(len(s["images"]) for s in samples)
     if not 1 <= num_frames <= have:
         raise ValueError(f"num_frames must be in [1, {have}], got {num_frames}")
-    return {k: torch.from_numpy(np.stack([s[k][:num_frames] for s in samples])) for k in SAMPLE_KEYS}
+    keys = SAMPLE_KEYS + tuple(k for k in OPTIONAL_KEYS if all(k in s for s in samples))
+    return {k: torch.from_numpy(np.stack([s[k][:num_frames] for s in samples])) for k in keys}
