@@ -614,7 +614,8 @@ def build_encoder(cfg: ModelConfig, load_weights: bool = True) -> ImageEncoder:
         model = PatchEmbedEncoder(cfg.image_size, cfg.grid_size, enc.cnn_widths[-1], enc.proj_dim)
     elif enc.name is EncoderName.XFEAT:
         model = XFeatEncoder(cfg.grid_size, enc.proj_dim)
-        if load_weights and not enc.weights:
+        on_meta = next(model.parameters()).device.type == "meta"  # shapes only (parameter and FLOP counts)
+        if load_weights and not enc.weights and not on_meta:
             path = xfeat_weights_file()
             model.load_backbone_weights(path)
             enc.weights_source = weights_provenance(path, XFEAT_PACKAGE)

@@ -11,7 +11,7 @@ import torch
 
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
-from vo.geometry import se3_from_Rt, so3_exp
+from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
 from vo.odometry import WindowEstimate
 from vo.preprocess import PreprocessMode, images_to_tensor, prepare_image
 
@@ -59,7 +59,7 @@ class NetworkWindowEstimator:
             T = out.T_world_from_cam[0].double()
         else:
             T = self.model.classical_poses(out, K)[0]
-        T = _orthonormalised(T.cpu().numpy())
+        T = orthonormalised_pose(T.cpu().numpy())  # float32-rounded rotations back onto SO(3)
         t2 = time.perf_counter()
         est = WindowEstimate([f.index for f in frames], T, rays=out.rays[0].double().cpu().numpy(),
                              grid_size=self.cfg.grid_size,
@@ -73,13 +73,6 @@ class NetworkWindowEstimator:
             est.timings["render"] = time.perf_counter() - t2
         self.windows += 1
         return est
-
-
-def _orthonormalised(T: np.ndarray) -> np.ndarray:
-    """Project float32-rounded rotations back onto SO(3) (SVD) so downstream checks see exact rotations."""
-    U, _, Vt = np.linalg.svd(T[:, :3, :3])
-    R = U @ Vt
-    return se3_from_Rt(R, T[:, :3, 3])
 
 
 def _novel_view(T: np.ndarray) -> np.ndarray:

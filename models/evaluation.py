@@ -36,7 +36,7 @@ import torch
 
 from models.data.windows import BBOX_EVAL_JITTER, CropMode, crop_square, square_window
 from vo.errors import CheckpointError, OutputError
-from vo.geometry import check_pose, se3_from_Rt, umeyama_alignment
+from vo.geometry import check_pose, nearest_rotation, orthonormalised_pose, se3_from_Rt, umeyama_alignment
 from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,8 @@ __all__ = [
     "ModelPredictor",
     "NUM_SETS",
     "EvalOptions",
+    "OpenCVPredictor",
+    "SlotMeanPredictor",
     "EvalResult",
     "Predictor",
     "ROTATION_METRIC",
@@ -62,11 +64,15 @@ METHOD_OURS = "ours"
 METHOD_CLASSICAL = "classical"
 METHOD_BASELINE = "ray_regression*"
 METHOD_NO_MOTION = "no_motion"
+METHOD_SLOT_MEAN = "slot_mean"
+METHOD_OPENCV = "opencv"
 ROTATION_METRIC = "rotation@15"
 CENTRE_METRIC = "center@0.1"
 NUM_SETS = "num_sets"
 METHOD_LABELS = {METHOD_OURS: "Ours (pose head)", METHOD_CLASSICAL: "Ours, classical conversion",
-                 METHOD_BASELINE: "Ray Regression*", METHOD_NO_MOTION: "All cameras equal (no-motion prior)"}
+                 METHOD_BASELINE: "Ray Regression*", METHOD_NO_MOTION: "All cameras equal (no-motion prior)",
+                 METHOD_SLOT_MEAN: "Training data's mean pose per slot",
+                 METHOD_OPENCV: "OpenCV window estimator (SIFT, essential matrix, PnP)"}
 
 
 @dataclass(frozen=True)
@@ -115,6 +121,68 @@ class NoMotionPredictor:
         return {METHOD_NO_MOTION: T}
 
 
+class SlotMeanPredictor:
+    """The best image-blind answer a network could learn: the mean normalised pose of each window slot over
+    ``windows`` training windows (chordal mean of the rotations, mean of the centres). Reads nothing of the input.
+
+    ``source`` is a training source (:class:`models.data.synthetic.SyntheticSource` by default) sampled with a
+    fixed seed; ``normalization`` that of the model.
+    """
+
+    methods = (METHOD_SLOT_MEAN,)
+
+    def __init__(self, image_size: int, normalization, source=None, windows: int = 128, frames: int = 8,
+                 seed: int = 0):
+        from models.data.synthetic import SyntheticSource
+        from vo.normalize import normalize_cameras
+
+        self.image_size = image_size
+        source = source or SyntheticSource(image_size)
+        rng = np.random.default_rng(seed)
+        Ts = []
+        while len(Ts) < windows:
+            w = source.sample(rng, frames)
+            try:
+                Ts.append(normalize_cameras(w.T_world_from_cam, normalization)[0])
+            except Exception as e:  # noqa: BLE001 - a window that cannot be normalised is skipped, as in training
+                log.debug("slot mean: skipping %s (%s)", w.name, e)
+        T = np.stack(Ts)  # (W, F, 4, 4)
+        self.T_slot = se3_from_Rt(nearest_rotation(T[..., :3, :3].sum(axis=0)), T[..., :3, 3].mean(axis=0))  # (F, 4, 4)
+        self.T_slot[..., :3, 3] += 1e-3 * np.arange(frames)[:, None] * np.array([0.0, 0.0, 1.0])  # alignable
+
+    def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        B, N = batch["images"].shape[:2]
+        return {METHOD_SLOT_MEAN: np.broadcast_to(self.T_slot[:N], (B, N, 4, 4)).copy()}
+
+
+class OpenCVPredictor:
+    """The project's classical window estimator (:class:`vo.opencv_frontend.OpenCVWindowEstimator`, SIFT) on
+    the same sets, at ``image_size`` (larger than the network's input: features need the pixels)."""
+
+    methods = (METHOD_OPENCV,)
+
+    def __init__(self, image_size: int = 384):
+        self.image_size = image_size
+
+    def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        from vo.frames import CameraIntrinsics, Frame
+        from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+
+        images = (batch["images"].numpy().transpose(0, 1, 3, 4, 2) * 255 + 0.5).astype(np.uint8)  # (B, N, S, S, 3)
+        K = batch["K"].double().numpy()
+        B, N = images.shape[:2]
+        out = np.empty((B, N, 4, 4))
+        for b in range(B):
+            est = OpenCVWindowEstimator(window_size=N, features=FeatureKind.SIFT)
+            frames = [Frame(i, float(i), images[b, i], CameraIntrinsics(K[b, i, 0, 0], K[b, i, 1, 1], K[b, i, 0, 2],
+                                                                         K[b, i, 1, 2], self.image_size,
+                                                                         self.image_size))
+                      for i in range(N)]
+            T = np.asarray(est.estimate(frames).T_win_from_cam, dtype=np.float64)
+            out[b] = T if np.isfinite(T).all() else np.tile(np.eye(4), (N, 1, 1))
+        return {METHOD_OPENCV: out}
+
+
 class ModelPredictor:
     """A network as a predictor: ``ours`` from its pose head (when it has one), ``classical`` from its rays.
 
@@ -143,17 +211,12 @@ class ModelPredictor:
         out = self.model(images, K, render_rays=0)
         preds: dict[str, np.ndarray] = {}
         if METHOD_OURS in self.names:
-            preds[self.names[METHOD_OURS]] = _orthonormalised(out.T_world_from_cam.double().cpu().numpy())
+            preds[self.names[METHOD_OURS]] = orthonormalised_pose(out.T_world_from_cam.double().cpu().numpy())
         if METHOD_CLASSICAL in self.names:
             preds[self.names[METHOD_CLASSICAL]] = self.model.classical_poses(out, K).cpu().numpy()
         self.forward_s += time.perf_counter() - t0
         self.last_rays = out.rays.double().cpu().numpy()
         return preds
-
-
-def _orthonormalised(T: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(T[..., :3, :3])
-    return se3_from_Rt(U @ Vt, T[..., :3, 3])
 
 
 def orderings(scene_name: str, num_frames: int, count: int, seed: int = 0) -> list[np.ndarray]:
@@ -397,10 +460,12 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
                         baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
                         data_options=None, device: str | None = None, record: str | Path | None = None,
                         progress: bool = False, synthetic_frames: int = 16,
-                        no_motion: bool = False) -> EvalResult:
+                        no_motion: bool = False, slot_mean: bool = False, opencv: bool = False) -> EvalResult:
     """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
     (``synthetic:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``), with ``ray_regression*`` from
-    ``baseline_checkpoint`` when given and the no-motion reference row with ``no_motion``."""
+    ``baseline_checkpoint`` when given, and the reference rows a learned model must beat: ``no_motion`` (all
+    cameras equal), ``slot_mean`` (the training data's mean pose per slot) and ``opencv`` (the classical window
+    estimator on the same sets)."""
     from models.data import DataOptions, load_eval_scenes
     from models.estimator import DEFAULT_CHECKPOINT
 
@@ -418,6 +483,10 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
         description["baseline_step"] = base_meta.get("step")
     if no_motion:
         predictors.append(NoMotionPredictor(model.cfg.image_size))
+    if slot_mean:
+        predictors.append(SlotMeanPredictor(model.cfg.image_size, model.cfg.normalization))
+    if opencv:
+        predictors.append(OpenCVPredictor())
     data_options = data_options or DataOptions(crop=options.crop)
     scenes = load_eval_scenes(source, model.cfg.image_size, options=data_options,
                               min_frames=max(options.num_frames), synthetic_frames=synthetic_frames)

@@ -18,11 +18,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, metavar="PATH",
                         help="model checkpoint (default: the shipped models/weights/small.pt)")
     parser.add_argument("--data", required=True, metavar="SOURCE",
-                        help="synthetic:SEED0-SEED1 (object scenes, inclusive) | co3d:ROOT (test split) | "
+                        help="synthetic:SEED0-SEED1 (object scenes, inclusive) | synthetic-walk:SEED0-SEED1 "
+                             "(hand-held walks through rooms) | co3d:ROOT (test split) | "
                              "nerf:PATH (transforms.json set, one scene) | seq:PATH (any sequence with "
                              "ground truth)")
     parser.add_argument("--no-motion", action="store_true",
                         help="add the reference row of a predictor that puts every camera at the same pose")
+    parser.add_argument("--slot-mean", action="store_true",
+                        help="add the row of the training data's mean pose per window slot (reads no image)")
+    parser.add_argument("--opencv", action="store_true",
+                        help="add the row of the OpenCV window estimator (SIFT) on the same sets")
+    parser.add_argument("--baselines", action="store_true",
+                        help="all three reference rows: --no-motion --slot-mean --opencv")
     parser.add_argument("--baseline-checkpoint", type=Path, metavar="PATH",
                         help="a model trained without the pose head: adds the 'ray_regression*' rows")
     parser.add_argument("--json", type=Path, metavar="OUT", help="write {method: {metric: {N: value}}} as JSON")
@@ -54,7 +61,9 @@ def main(args: argparse.Namespace) -> int:
     result = evaluate_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
                                  options=options, data_options=data_options,
                                  device=args.device, record=args.save, progress=not args.no_progress,
-                                 synthetic_frames=args.synthetic_frames, no_motion=args.no_motion)
+                                 synthetic_frames=args.synthetic_frames,
+                                 no_motion=args.no_motion or args.baselines,
+                                 slot_mean=args.slot_mean or args.baselines, opencv=args.opencv or args.baselines)
     print(result.to_markdown(), end="")
     rate = result.windows / result.seconds if result.seconds > 0 else float("nan")
     print(f"{result.windows} windows in {result.seconds:.1f} s ({rate:.1f} windows/s)")

@@ -93,8 +93,9 @@ def test_two_cpu_processes_keep_identical_replicas(tmp_path):
     assert all(torch.equal(ck["model"][k], s0[k]) for k in s0)
     torch.manual_seed(0)
     init = CameraRayTokenNet(build_model_config("small", TINY)).state_dict()
-    moved = [k for k in init if init[k].is_floating_point() and not torch.equal(init[k], s0[k])]
-    assert len(moved) > len(init) // 2
+    trained = [k for k in init if not k.startswith("encoder.")]  # the pretrained encoder is frozen
+    moved = [k for k in trained if init[k].is_floating_point() and not torch.equal(init[k], s0[k])]
+    assert len(moved) > len(trained) // 2
     # metrics.csv (rank 0) logs the losses averaged over the ranks.
     with open(out / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))

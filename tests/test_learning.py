@@ -30,8 +30,8 @@ LR = 3e-3
 
 
 def reduced_small_preset():
-    """The small preset shrunk to train in seconds: 32 px input, 4×4 patches, DiT depth 2 / hidden 64."""
-    cfg = get_preset("small")
+    """The from-scratch CNN preset shrunk to train in seconds: 32 px input, 4×4 patches, DiT depth 2 / hidden 64."""
+    cfg = get_preset("small_cnn")
     cfg.encoder = EncoderConfig(cnn_widths=(16, 32, 64), cnn_convs_per_stage=1)
     cfg.dit = DiTConfig(depth=2, hidden=64, heads=4, branch_layers=1)
     cfg.pose = PoseHeadConfig(hidden=64)

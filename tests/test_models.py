@@ -639,7 +639,7 @@ def test_encoders_normalise_their_inputs(dinov2_source):
     encoders = [
         (dinov2_source[0], [0.5] * 3, [0.5] * 3, 28),
         (build_encoder(conv_cfg.validate()), [0.485, 0.456, 0.406], [0.229, 0.224, 0.225], 64),
-        (build_encoder(get_preset("small")), [0.5] * 3, [0.5] * 3, 128),
+        (build_encoder(get_preset("small_cnn")), [0.5] * 3, [0.5] * 3, 128),
     ]
     for enc, mean, std, size in encoders:
         enc.eval()
@@ -652,7 +652,7 @@ def test_encoders_normalise_their_inputs(dinov2_source):
 
 
 def test_patch_embed_encoder_keeps_each_patch_content():
-    cfg = get_preset("small")
+    cfg = get_preset("small_cnn")
     cfg.encoder = EncoderConfig(name=EncoderName.PATCH_EMBED, cnn_widths=(64,))
     cfg.validate()
     enc = build_encoder(cfg)

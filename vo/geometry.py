@@ -248,6 +248,19 @@ def quat_xyzw_from_rotmat(R: Array) -> Array:
     return quat_xyzw_from_wxyz(quat_wxyz_from_rotmat(R))
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest ``M`` ``(..., 3, 3)`` in the Frobenius norm (SVD projection with det = +1)."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
+
+
+def orthonormalised_pose(T: np.ndarray) -> np.ndarray:
+    """``T`` ``(..., 4, 4)`` with its rotation block replaced by the nearest rotation."""
+    return se3_from_Rt(nearest_rotation(T[..., :3, :3]), T[..., :3, 3])
+
+
 # --------------------------------------------------------------------------------------------- SE(3)
 
 

@@ -27,6 +27,7 @@ __all__ = ["DataKind", "DataOptions", "DataSpec", "EvalScenes", "build_source", 
 
 class DataKind(StrEnum):
     SYNTHETIC = "synthetic"
+    SYNTHETIC_WALK = "synthetic-walk"  # evaluation only: hand-held walks through rooms
     CO3D = "co3d"
     NERF = "nerf"
     SEQ = "seq"
@@ -45,9 +46,9 @@ class DataSpec:
         try:
             k = DataKind(kind.strip().lower())
         except ValueError:
-            raise ConfigError(f"unknown data source {text!r}: use synthetic, co3d:ROOT, nerf:PATH or "
-                              "seq:PATH") from None
-        if k is not DataKind.SYNTHETIC and not arg:
+            raise ConfigError(f"unknown data source {text!r}: use synthetic, synthetic-walk:SEEDS, co3d:ROOT, "
+                              "nerf:PATH or seq:PATH") from None
+        if k not in (DataKind.SYNTHETIC, DataKind.SYNTHETIC_WALK) and not arg:
             raise ConfigError(f"data source {text!r} needs a path: {k.value}:PATH")
         return DataSpec(k, arg or None)
 
@@ -95,6 +96,9 @@ def build_source(spec: DataSpec | str, image_size: int, options: DataOptions | N
     spec = spec if isinstance(spec, DataSpec) else DataSpec.parse(spec)
     options = options or DataOptions()
     cache = options.cache_max_side or 2 * image_size
+    if spec.kind is DataKind.SYNTHETIC_WALK:
+        raise ConfigError(f"training data {spec}: synthetic-walk is an evaluation set; train on synthetic "
+                          "(--object-ratio sets the share of orbits and walks)")
     if spec.kind is DataKind.SYNTHETIC:
         if spec.arg is not None:
             raise ConfigError(f"training data {spec}: synthetic windows are drawn on the fly, "
@@ -148,9 +152,10 @@ def load_eval_scenes(spec: DataSpec | str, image_size: int, *, options: DataOpti
     spec = spec if isinstance(spec, DataSpec) else DataSpec.parse(spec)
     options = options or DataOptions()
     cache = options.cache_max_side or 2 * image_size
-    if spec.kind is DataKind.SYNTHETIC:
+    if spec.kind in (DataKind.SYNTHETIC, DataKind.SYNTHETIC_WALK):
         seeds = _seed_range(spec.arg)
-        scenes = synthetic_scenes(seeds, image_size, synthetic_frames)
+        kind = "trajectory" if spec.kind is DataKind.SYNTHETIC_WALK else "object"
+        scenes = synthetic_scenes(seeds, image_size, synthetic_frames, kind)
         return EvalScenes(scenes, {}, {"source": str(spec), "scenes": len(scenes),
                                        "frames_per_scene": synthetic_frames})
     if spec.kind is DataKind.CO3D:

@@ -65,15 +65,23 @@ class SyntheticSource:
                 "stride_range": list(self.stride_range), "depth": self.depth}
 
 
-class SyntheticScene:
-    """An object scene rendered on first use (``num_frames`` square views) and dropped by :meth:`release`, so
-    an evaluation over many seeds holds one scene's images at a time."""
+# Walk scenes for evaluation: frames at 10 Hz, so 16 frames span 1.6 s of a hand-held walk.
+WALK_EVAL_FPS = 10.0
 
-    def __init__(self, seed: int, image_size: int, num_frames: int = 16):
+
+class SyntheticScene:
+    """A synthetic scene rendered on first use (``num_frames`` square views) and dropped by :meth:`release`, so
+    an evaluation over many seeds holds one scene's images at a time: an object orbit (``kind="object"``) or
+    a hand-held walk through a room (``kind="trajectory"``, frames at :data:`WALK_EVAL_FPS`)."""
+
+    def __init__(self, seed: int, image_size: int, num_frames: int = 16, kind: str = "object"):
+        from vo.synth import SceneKind
+
         self.seed = int(seed)
         self.image_size = int(image_size)
-        self.name = f"synthetic-object-{self.seed}"
-        self.category = "synthetic_object"
+        self.kind = SceneKind(kind)
+        self.name = f"synthetic-{self.kind.value}-{self.seed}"
+        self.category = f"synthetic_{self.kind.value}"
         self._num_frames = int(num_frames)
         self._frames: FrameSet | None = None
 
@@ -81,7 +89,8 @@ class SyntheticScene:
         if self._frames is None:
             from vo.synth import SceneKind, SynthConfig, generate_sequence
 
-            seq = generate_sequence(SynthConfig(scene=SceneKind.OBJECT, frames=self._num_frames,
+            fps = WALK_EVAL_FPS if self.kind is SceneKind.TRAJECTORY else 30.0
+            seq = generate_sequence(SynthConfig(scene=self.kind, frames=self._num_frames, fps=fps,
                                                 width=self.image_size, height=self.image_size, seed=self.seed))
             self._frames = FrameSet(self.name, self.category, list(seq.images), seq.K, seq.T_world_from_cam,
                                     augment=False)
@@ -102,6 +111,7 @@ class SyntheticScene:
         self._frames = None
 
 
-def synthetic_scenes(seeds: range, image_size: int, num_frames: int = 16) -> list[SyntheticScene]:
-    """Object scenes (:class:`vo.synth.SceneKind.OBJECT`), one per seed, ``num_frames`` square views each."""
-    return [SyntheticScene(seed, image_size, num_frames) for seed in seeds]
+def synthetic_scenes(seeds: range, image_size: int, num_frames: int = 16, kind: str = "object"
+                     ) -> list[SyntheticScene]:
+    """Scenes of one kind (:class:`vo.synth.SceneKind` value), one per seed, ``num_frames`` square views each."""
+    return [SyntheticScene(seed, image_size, num_frames, kind) for seed in seeds]
