@@ -26,7 +26,8 @@ from models.data import SampleSpec, SyntheticSource, WindowBatches, collate  # n
 from models.losses import compute_losses  # noqa: E402
 from models.network import CameraRayTokenNet  # noqa: E402
 
-SETTINGS = {"small": {"batch": 4, "ns": (2, 8)}, "paper": {"batch": 1, "ns": (2, 8)}}
+SETTINGS = {"small": {"batch": 4, "ns": (2, 8)}, "small_cnn": {"batch": 4, "ns": (2, 8)},
+            "paper": {"batch": 1, "ns": (2, 8)}}
 
 
 def bench_preset(name: str, steps: int, batch: int, ns: tuple[int, ...]) -> dict:
@@ -34,8 +35,9 @@ def bench_preset(name: str, steps: int, batch: int, ns: tuple[int, ...]) -> dict
     torch.manual_seed(0)
     model = CameraRayTokenNet(cfg).train()
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    spec = SampleSpec(cfg.image_size, cfg.grid_size, cfg.normalization)
-    stream = WindowBatches([SyntheticSource(cfg.image_size, 0.5)], spec, batch, seed=0,
+    matches = cfg.matching.enabled and cfg.loss.flow_weight > 0  # as vo train: depth for the flow loss
+    spec = SampleSpec(cfg.image_size, cfg.grid_size, cfg.normalization, match_stride=8 if matches else None)
+    stream = WindowBatches([SyntheticSource(cfg.image_size, 0.5, depth=matches)], spec, batch, seed=0,
                            frames_per_window=cfg.max_images)
     stream.batch(0)  # the texture bank of the renderer is built once per process
     data_s = []
@@ -78,7 +80,7 @@ def main() -> int:
         steps = min(args.steps, 2) if name == "paper" else args.steps
         r = bench_preset(name, steps, s["batch"], s["ns"])
         results.append(r)
-        line = (f"{name:6s} {r['parameters'] / 1e6:6.1f} M params, batch {r['batch']}: data "
+        line = (f"{name:9s} {r['parameters'] / 1e6:6.1f} M params, batch {r['batch']}: data "
                 f"{r['data_samples_per_s']:6.1f} samples/s")
         for n in s["ns"]:
             line += f" | N={n}: step {r[f'N{n}_step_s'] * 1e3:8.1f} ms, {r[f'N{n}_samples_per_s']:6.2f} samples/s"

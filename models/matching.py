@@ -87,12 +87,16 @@ class CrossFrameMatcher(nn.Module):
         corr = torch.einsum("bncd,bkd->bnck", f, ref)  # (B, N, C, C) cosine similarities
         prob = torch.softmax(corr / self.log_temperature.exp(), dim=-1)
         best = prob.argmax(dim=-1)  # (B, N, C)
-        uv = self.cell_uv.to(f)  # (C, 2)
-        near = (uv[None, None, None, :, :] - uv[best][..., None, :]).abs().amax(dim=-1)  # (B, N, C, C) Chebyshev px
-        window = (near <= cfg.softargmax_radius * XFEAT_STRIDE + 0.5).to(prob)
-        w = prob * window
+        rs = cfg.softargmax_radius
+        off = torch.arange(-rs, rs + 1, device=f.device)
+        rows = (best // Wc)[..., None, None] + off[:, None]  # (B, N, C, 2rs+1, 1)
+        cols = (best % Wc)[..., None, None] + off[None, :]  # (B, N, C, 1, 2rs+1)
+        inside = ((rows >= 0) & (rows < Hc) & (cols >= 0) & (cols < Wc)).flatten(-2)  # (B, N, C, W)
+        idx = (rows.clamp(0, Hc - 1) * Wc + cols.clamp(0, Wc - 1)).flatten(-2)  # (B, N, C, W) window cells
+        w = prob.gather(-1, idx) * inside.to(prob)
         confidence = w.sum(dim=-1)  # (B, N, C)
-        match_uv = torch.einsum("bnck,kx->bncx", w / confidence.clamp_min(1e-9)[..., None], uv)  # (B, N, C, 2)
+        uv = self.cell_uv.to(f)  # (C, 2)
+        match_uv = ((w / confidence.clamp_min(1e-9)[..., None])[..., None] * uv[idx]).sum(dim=-2)  # (B, N, C, 2)
         flow = match_uv - match_uv[:, :1]  # the reference's self-match bias removed: zero for a copy
 
         # Local correlation volume around each cell's own position in the reference.

@@ -127,7 +127,7 @@ class CameraRayTokenNet(nn.Module):
         cfg = self.cfg
         B, N = images.shape[:2]
         P = cfg.num_patches
-        if any(p.requires_grad for p in self.encoder.parameters()):
+        if images.requires_grad or any(p.requires_grad for p in self.encoder.parameters()):
             feats = self.encoder(images.flatten(0, 1))  # (B·N, C, G, G)
         else:
             with torch.no_grad():  # a frozen encoder needs no activations kept for backward
