@@ -456,21 +456,14 @@ def _load(path: Path, device: str, what: str):
     return load_model(path, device=device)
 
 
-def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
-                        baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
-                        data_options=None, device: str | None = None, record: str | Path | None = None,
-                        progress: bool = False, synthetic_frames: int = 16,
-                        no_motion: bool = False, slot_mean: bool = False, opencv: bool = False) -> EvalResult:
-    """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
-    (``synthetic:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``), with ``ray_regression*`` from
-    ``baseline_checkpoint`` when given, and the reference rows a learned model must beat: ``no_motion`` (all
-    cameras equal), ``slot_mean`` (the training data's mean pose per slot) and ``opencv`` (the classical window
-    estimator on the same sets)."""
-    from models.data import DataOptions, load_eval_scenes
+def build_predictors(checkpoint: str | Path | None, baseline_checkpoint: str | Path | None, no_motion: bool,
+                     device: str, *, slot_mean: bool = False, opencv: bool = False
+                     ) -> tuple[list[Predictor], dict[str, Any], Any]:
+    """The method rows of an evaluation: ``(predictors, description, the main model)``; the reference rows a
+    learned model must beat are ``no_motion`` (all cameras equal), ``slot_mean`` (the training data's mean pose
+    per slot) and ``opencv`` (the classical window estimator on the same sets)."""
     from models.estimator import DEFAULT_CHECKPOINT
 
-    options = options or EvalOptions()
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     model, meta = _load(ckpt, device, "model")
     predictors: list[Predictor] = [ModelPredictor(model, device)]
@@ -487,6 +480,24 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
         predictors.append(SlotMeanPredictor(model.cfg.image_size, model.cfg.normalization))
     if opencv:
         predictors.append(OpenCVPredictor())
+    return predictors, description, model
+
+
+def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
+                        baseline_checkpoint: str | Path | None = None, options: EvalOptions | None = None,
+                        data_options=None, device: str | None = None, record: str | Path | None = None,
+                        progress: bool = False, synthetic_frames: int = 16,
+                        no_motion: bool = False, slot_mean: bool = False, opencv: bool = False) -> EvalResult:
+    """Evaluate ``checkpoint`` (default: the shipped ``models/weights/small.pt``) on ``source``
+    (``synthetic:SEED0-SEED1`` | ``synthetic-walk:SEED0-SEED1`` | ``co3d:ROOT`` | ``nerf:PATH`` | ``seq:PATH``),
+    with ``ray_regression*`` from ``baseline_checkpoint`` when given and the reference rows of
+    :func:`build_predictors`."""
+    from models.data import DataOptions, load_eval_scenes
+
+    options = options or EvalOptions()
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    predictors, description, model = build_predictors(checkpoint, baseline_checkpoint, no_motion, device,
+                                                      slot_mean=slot_mean, opencv=opencv)
     data_options = data_options or DataOptions(crop=options.crop)
     scenes = load_eval_scenes(source, model.cfg.image_size, options=data_options,
                               min_frames=max(options.num_frames), synthetic_frames=synthetic_frames)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import logging
 import os
 from pathlib import Path
 
@@ -12,11 +13,16 @@ REPO_RECORDINGS = Path("recordings")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequence", type=Path, help="sequence folder or file (TUM, KITTI, EuRoC, images, video, "
-                                               "transforms.json, New Tsukuba, MCAP)")
+                                               "transforms.json, NeRF-synthetic, New Tsukuba, MCAP, 7-Scenes, "
+                                               "COLMAP)")
     src = p.add_argument_group("input")
-    src.add_argument("--format", default=None, help="override format detection "
-                                                    "(tum, kitti, euroc, folder, video, nerf, tsukuba, mcap)")
+    src.add_argument("--format", default=None, help="override format detection (tum, kitti, euroc, folder, "
+                                                    "video, nerf, tsukuba, mcap, 7scenes, colmap)")
+    src.add_argument("--split", choices=["train", "val", "test", "all"], default=None,
+                     help="split of a NeRF-synthetic folder (default train)")
     src.add_argument("--intrinsics", type=Path, default=None, help="intrinsics yaml/json (fx fy cx cy [distortion])")
+    src.add_argument("--fov", type=float, default=None, metavar="DEG",
+                     help="horizontal field of view for an image folder or video without intrinsics")
     src.add_argument("--topic", default=None, help="MCAP image topic")
     src.add_argument("--start", type=int, default=0, help="first frame")
     src.add_argument("--end", type=int, default=None, help="stop before this frame")
@@ -30,9 +36,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="network poses from the pose head or from the classical conversion of its rays")
     fe.add_argument("--window", type=int, default=None, help="frames per window (default: the model's maximum, 8)")
     fe.add_argument("--window-stride", type=int, default=None, help="keyframes between window starts (default N/2)")
-    fe.add_argument("--features", choices=["orb", "sift"], default="orb", help="OpenCV front-end features")
-    fe.add_argument("--max-features", type=int, default=4000, help="OpenCV front-end features per frame")
-    fe.add_argument("--keyframes", choices=["all", "parallax"], default="all", help="keyframe selection")
+    fe.add_argument("--features", choices=["klt", "orb", "sift", "xfeat"], default="klt",
+                    help="classical front-end tracks: KLT on corners (default), or ORB / SIFT / XFeat descriptors")
+    fe.add_argument("--geometry", choices=["poselib", "opencv"], default="poselib",
+                    help="classical front-end robust estimators: PoseLib LO-RANSAC (default) or OpenCV")
+    fe.add_argument("--refine", choices=["none", "ba"], default="none",
+                    help="ba: local bundle adjustment of each window (GTSAM), any front-end's poses as initial values")
+    fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
+    fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
+                    help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
+                         "survival of its own tracks — all frames otherwise)")
     fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
     fe.add_argument("--device", default="cpu", help="torch device for the network")
     be = p.add_argument_group("back-end")
@@ -54,23 +67,79 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--no-record", action="store_true", help="no Rerun recording")
     out.add_argument("--mcap", type=Path, default=None, help="also export the poses as foxglove MCAP")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
+    out.add_argument("--export-colmap", type=Path, default=None, metavar="DIR",
+                     help="also write the poses as a COLMAP text model (DIR/sparse/0, DIR/images)")
+    out.add_argument("--export-nerfstudio", type=Path, default=None, metavar="FILE",
+                     help="also write the poses as a nerfstudio / instant-ngp transforms.json")
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """Every option's range, the device and the output paths, before anything is read or written."""
+    from pipelines.options import check_device, check_float, check_int
+    from vo.errors import ConfigError
+
+    check_int(args, "--start", lo=0)
+    check_int(args, "--stride", lo=1)
+    if args.end is not None and args.end <= args.start:
+        raise ConfigError(f"--end must be greater than --start ({args.start}), got {args.end}")
+    check_int(args, "--window", lo=2)
+    check_int(args, "--window-stride", lo=1)
+    if args.window is not None and args.window_stride is not None and args.window > 2 \
+            and args.window_stride > args.window - 2:
+        raise ConfigError(f"--window-stride {args.window_stride} leaves fewer than 2 frames shared by "
+                          f"consecutive windows of {args.window} (use at most {args.window - 2})")
+    check_int(args, "--max-features", lo=8)
+    check_float(args, "--min-parallax", lo=0.0, lo_open=True)
+    check_float(args, "--rotation-sigma-deg", lo=0.0, lo_open=True)
+    check_float(args, "--translation-sigma-rel", lo=0.0, lo_open=True)
+    check_float(args, "--huber", lo=0.0)
+    check_device(args.device)
+    for option, path in (("--save", args.save), ("--mcap", args.mcap)):
+        if path is not None:
+            check_output_file(path, option)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a folder")
+
+
+def check_output_file(path: Path, option: str) -> None:
+    from vo.errors import ConfigError
+
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder, not a file")
+    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise ConfigError(f"{option} {path}: {parent} is not a writable folder")
 
 
 def build_estimator(args: argparse.Namespace):
     """The window estimator the options ask for, and a short name of the model for output names."""
+    est, name = _build_window_estimator(args)
+    if getattr(args, "refine", "none") == "ba":
+        from vo.frontend.bundle import BundleAdjustedEstimator
+
+        return BundleAdjustedEstimator(est), f"{name}-ba"
+    return est, name
+
+
+def _build_window_estimator(args: argparse.Namespace):
     from vo.odometry import GroundTruthEstimator
-    from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+    from vo.opencv_frontend import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
 
     if args.frontend == "oracle":
         return GroundTruthEstimator(args.window or 8), "oracle"
     if args.frontend == "opencv":
-        est = OpenCVWindowEstimator(args.window or 8, FeatureKind(args.features), max_features=args.max_features)
+        est = TrackWindowEstimator(args.window or 8, FeatureKind(args.features),
+                                   WindowConfig(solver=GeometrySolver(args.geometry)), max_features=args.max_features)
         return est, f"opencv-{args.features}"
     from models.checkpoint import load_model
     from models.estimator import DEFAULT_CHECKPOINT, NetworkWindowEstimator, PoseSource
+    from vo.errors import ConfigError
 
     path = args.checkpoint or DEFAULT_CHECKPOINT
     model, _ = load_model(path, device=args.device)
+    if args.window is not None and args.window > model.cfg.max_images:
+        raise ConfigError(f"--window must be in 2…{model.cfg.max_images} for the model {path} "
+                          f"(its maximum window), got {args.window}")
     render_every = 0 if args.no_record else 8
     est = NetworkWindowEstimator(model, args.window, PoseSource(args.pose_source), device=args.device,
                                  render_every=render_every)
@@ -109,36 +178,50 @@ def main(args: argparse.Namespace) -> int:
     from vo.posegraph import GraphConfig
     from vo.readers import open_sequence
     from vo.recording import Recorder
-    from vo.runner import run_sequence
+    from vo.runner import partial_path, publish, run_sequence
 
+    check_arguments(args)
     reader = open_sequence(args.sequence, args.format, intrinsics=args.intrinsics, topic=args.topic,
-                           start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort)
+                           start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort,
+                           split=args.split, fov_deg=args.fov)
     estimator, model_name = build_estimator(args)
     out_dir = args.out or Path("runs") / f"{reader.name}-{model_name}"
     check_writable_dir(out_dir)  # fail before the run, not after it
     rrd = None if args.no_record else (args.save or default_recording_path(reader.name, model_name))
     config = OdometryConfig(
         window_stride=args.window_stride,
-        keyframes=KeyframePolicy(args.keyframes),
+        keyframes=KeyframePolicy(args.keyframes or ("tracks" if args.frontend == "opencv" else "all")),
         min_parallax_px=args.min_parallax,
         sigma_mode=SigmaMode(args.sigma_mode),
         rotation_sigma_deg=args.rotation_sigma_deg,
         translation_sigma_rel=args.translation_sigma_rel,
         graph=GraphConfig(huber_k=args.huber if args.huber > 0 else None, use_sim3=args.sim3),
     )
-    recorder = Recorder(rrd, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
+    # The recording and the MCAP file are written beside their final names and moved there on success.
+    rrd_partial = None if rrd is None else partial_path(rrd)
+    mcap_partial = None if args.mcap is None else partial_path(args.mcap)
+    recorder = Recorder(rrd_partial, recording_name=f"{reader.name} · {model_name}", connect=args.connect,
                         spawn=args.spawn, enabled=not args.no_record)
-    mcap = McapPoseWriter(args.mcap) if args.mcap else None
+    mcap = McapPoseWriter(mcap_partial) if args.mcap else None
     bar = None if args.no_progress else tqdm(total=len(reader), unit="frame", desc=f"vo run {reader.name}")
+    ok = False
     try:
         result = run_sequence(reader, estimator, out_dir, config, recorder=recorder, mcap=mcap,
                               alignment=Alignment(args.align), progress=bar)
+        ok = True
     finally:
         if bar is not None:
             bar.close()
         recorder.close()
         if mcap is not None:
             mcap.close()
+        for partial, final in ((rrd_partial, rrd), (mcap_partial, args.mcap)):
+            if partial is None or not partial.exists():
+                continue
+            if ok:
+                publish(partial, final)
+            else:
+                logging.getLogger("vo.runner").warning("this run's partial output: %s", partial)
     s = result.summary
     print(f"{reader.name}: {s['frames']} frames, {s['windows']} windows, {s['frames_per_s']:.1f} frames/s "
           f"({model_name})")
@@ -147,9 +230,15 @@ def main(args: argparse.Namespace) -> int:
         print(f"recording: {rrd}  (open with: rerun {rrd})")
     if args.mcap:
         print(f"mcap: {args.mcap}")
+    from vo.export.poses import write_run_exports
+
+    for what, path in write_run_exports(result, reader, args.export_colmap, args.export_nerfstudio).items():
+        print(f"{what}: {path}")
     if result.comparison is not None:
         from vo.plots import plot_trajectory_comparison
 
         print(format_table(result.comparison.to_dict()))
-        plot_trajectory_comparison(result.comparison, out_dir / "comparison.png", title=f"{reader.name} ({model_name})")
+        png = out_dir / "comparison.png"
+        plot_trajectory_comparison(result.comparison, partial_path(png), title=f"{reader.name} ({model_name})")
+        publish(partial_path(png), png)
     return 0
