@@ -157,11 +157,12 @@ class SlotMeanPredictor:
 
 class OpenCVPredictor:
     """The project's classical window estimator (:class:`vo.opencv_frontend.OpenCVWindowEstimator`, SIFT) on
-    the same sets, at ``image_size`` (larger than the network's input: features need the pixels)."""
+    the same sets, at ``image_size`` (larger than the network's input: features need the pixels; evaluation
+    scenes are held at twice the network's input size)."""
 
     methods = (METHOD_OPENCV,)
 
-    def __init__(self, image_size: int = 384):
+    def __init__(self, image_size: int = 256):
         self.image_size = image_size
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -479,7 +480,7 @@ def build_predictors(checkpoint: str | Path | None, baseline_checkpoint: str | P
     if slot_mean:
         predictors.append(SlotMeanPredictor(model.cfg.image_size, model.cfg.normalization))
     if opencv:
-        predictors.append(OpenCVPredictor())
+        predictors.append(OpenCVPredictor(2 * model.cfg.image_size))
     return predictors, description, model
 
 

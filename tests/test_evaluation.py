@@ -241,3 +241,46 @@ def test_no_motion_reference_scores_the_fraction_of_small_true_rotations():
             hits, total = hits + int((e < 15).sum()), total + e.size
         assert table[str(n)] == pytest.approx(hits / total)
     assert table["8"] < 0.2
+
+
+def test_slot_mean_reference_is_the_mean_normalised_pose_of_each_slot():
+    from models.data.windows import Window
+    from models.evaluation import SlotMeanPredictor
+    from vo.normalize import Normalization, normalize_sequence
+
+    scenes = [_scene("a", "c", n=8, seed=1), _scene("b", "c", n=8, seed=2)]
+
+    class TwoWindows:  # a training source that alternates between two fixed windows
+        k = 0
+
+        def sample(self, rng, frames):
+            s = scenes[self.k % 2]
+            self.k += 1
+            return Window(list(s.images), s.K, s.T_world_from_cam)
+
+    pred = SlotMeanPredictor(16, Normalization.SEQUENCE, source=TwoWindows(), windows=2)
+    T = np.stack([normalize_sequence(s.T_world_from_cam)[0] for s in scenes])
+    np.testing.assert_allclose(pred.T_slot[:, :3, 3] - 1e-3 * np.arange(8)[:, None] * [0, 0, 1],
+                               T[..., :3, 3].mean(axis=0), atol=1e-12)
+    R = pred.T_slot[:, :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.tile(np.eye(3), (8, 1, 1)), atol=1e-12)
+    # The chordal mean of two rotations is their geodesic midpoint.
+    from vo.geometry import geodesic_angle_deg
+
+    a, b = geodesic_angle_deg(R, T[0, :, :3, :3]), geodesic_angle_deg(R, T[1, :, :3, :3])
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    out = pred({"images": torch.zeros(3, 5, 3, 16, 16)})["slot_mean"]
+    assert out.shape == (3, 5, 4, 4) and np.array_equal(out[2], pred.T_slot[:5])
+
+
+def test_opencv_reference_row_recovers_synthetic_walks():
+    from models.data import load_eval_scenes
+    from models.evaluation import OpenCVPredictor
+
+    scenes = load_eval_scenes("synthetic-walk:3-4", 64, synthetic_frames=8)
+    assert scenes.scenes[0].category == "synthetic_trajectory"
+    result = evaluate(scenes.scenes, [OpenCVPredictor(128), NoMotionPredictor(64)],
+                      EvalOptions(num_frames=(4,), orderings=2))
+    table = result.to_json()
+    assert table["opencv"][ROTATION_METRIC]["4"] >= 0.9
+    assert table["opencv"][CENTRE_METRIC]["4"] > table["no_motion"][CENTRE_METRIC]["4"]

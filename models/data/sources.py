@@ -155,7 +155,7 @@ def load_eval_scenes(spec: DataSpec | str, image_size: int, *, options: DataOpti
     if spec.kind in (DataKind.SYNTHETIC, DataKind.SYNTHETIC_WALK):
         seeds = _seed_range(spec.arg)
         kind = "trajectory" if spec.kind is DataKind.SYNTHETIC_WALK else "object"
-        scenes = synthetic_scenes(seeds, image_size, synthetic_frames, kind)
+        scenes = synthetic_scenes(seeds, cache, synthetic_frames, kind)  # rendered finer, resized per method
         return EvalScenes(scenes, {}, {"source": str(spec), "scenes": len(scenes),
                                        "frames_per_scene": synthetic_frames})
     if spec.kind is DataKind.CO3D:
