@@ -248,3 +248,91 @@ def test_export_bad_inputs(tmp_path, run):
 
         compare_graph(Namespace(est=tmp_path / "graph.g2o", gt=run["seq"] / "groundtruth.txt", format_gt=None,
                                 max_diff=0.02, worst=3, sort="rotation", json=None))
+
+
+def test_landmarks_triangulation_and_distortion(rng):
+    import cv2
+
+    from vo.export.landmarks import distort_observations, triangulate_dlt
+
+    K = np.array([[300.0, 0, 160], [0, 310.0, 120], [0, 0, 1]])
+    T = random_poses(rng, 4)
+    X = T[0, :3, :3] @ np.array([0.2, -0.1, 4.0]) + T[0, :3, 3]
+    P = np.stack([K @ se3_inverse(Ti)[:3] for Ti in T])
+    x = P @ np.append(X, 1.0)
+    np.testing.assert_allclose(triangulate_dlt(P, x[:, :2] / x[:, 2:]), X, atol=1e-9)
+    dist = (0.05, -0.02, 0.001, 0.002)
+    uv = np.array([[10.0, 20.0], [160.0, 120.0], [300.0, 200.0]])
+    lm = distort_observations(Landmarks(np.zeros((1, 3)), np.zeros((1, 3), np.uint8),
+                                        np.column_stack([np.zeros(3), np.zeros(3), uv])), K, dist)
+    back = cv2.undistortPoints(lm.observations[:, 2:4].reshape(-1, 1, 2), K, np.array(dist), P=K).reshape(-1, 2)
+    np.testing.assert_allclose(back, uv, atol=1e-3)
+    np.testing.assert_allclose(lm.observations[1, 2:4], [160.0, 120.0], atol=1e-9)  # the centre stays
+
+
+def test_classical_front_end_landmarks_in_points3d(tmp_path):
+    """The classical front-end's tracks become COLMAP points whose reprojection agrees with the exported cameras."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from vo.api import FrontendOptions, run_vo
+
+    cfg = SynthConfig(scene=SceneKind.TRAJECTORY, frames=30, width=320, height=240, seed=3)
+    seq = write_tum_layout(generate_sequence(cfg), tmp_path / "s")
+    run = run_vo(seq, FrontendOptions("opencv"), out_dir=tmp_path / "o", record=False,
+                 export_colmap=tmp_path / "c")
+    assert run.outputs["landmarks"] == tmp_path / "o" / "landmarks.npz"
+    rec = pycolmap.Reconstruction(str(tmp_path / "c" / "sparse" / "0"))
+    assert rec.num_images() == 30 and rec.num_points3D() > 100 and rec.compute_mean_track_length() > 3
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1.0  # px, at 320x240
+    assert vo_main(["export-poses", str(tmp_path / "o"), "--to", "colmap"]) == 0  # from the run folder alone
+    again = pycolmap.Reconstruction(str(tmp_path / "o" / "colmap" / "sparse" / "0"))
+    assert again.num_points3D() == rec.num_points3D()
+
+
+def test_video_frames_are_written_for_the_exports(tmp_path):
+    import cv2
+    import yaml
+
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=16, width=160, height=120, seed=2))
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
+    for image in seq.images:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    writer.release()
+    K = seq.K
+    (tmp_path / "walk.yaml").write_text(yaml.safe_dump({"fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                                                        "cx": float(K[0, 2]), "cy": float(K[1, 2])}))
+    out = tmp_path / "out"
+    assert vo_main(["run", str(video), "--frontend", "opencv", "--out", str(out), "--no-record", "--no-progress",
+                    "--export-nerfstudio", str(tmp_path / "ns" / "transforms.json")]) == 0
+    _, T = read_tum(out / "trajectory.tum")
+    ns = open_sequence(tmp_path / "ns" / "transforms.json")
+    assert len(ns) == 16 and ns.intrinsics.fx == K[0, 0]
+    np.testing.assert_allclose(np.stack([ns.ground_truth[k] for k in range(16)]), T, atol=1e-8)
+    frame5 = [f for f in ns][5].image
+    cap = cv2.VideoCapture(str(video))
+    for _ in range(6):
+        ok, bgr = cap.read()
+    np.testing.assert_array_equal(frame5, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))  # the video's own frame 5
+    # frames.json now points at the written frames: the run folder alone exports again.
+    assert vo_main(["export-poses", str(out), "--to", "colmap"]) == 0
+    assert open_sequence(out / "colmap").ground_truth[3] is not None
+
+
+def test_compare_graph_with_kitti_ground_truth_and_sim3_graph(run, tmp_path, capsys):
+    from vo.trajio import write_kitti
+
+    seq = open_sequence(run["seq"])
+    write_kitti(tmp_path / "gt.kitti", np.stack([seq.ground_truth[i] for i in range(len(seq))]))
+    js = tmp_path / "e.json"
+    assert vo_main(["compare", str(run["out"] / "graph.g2o"), str(tmp_path / "gt.kitti"), "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert d["skipped"] == 0 and d["rotation_deg"]["max"] < 1e-3
+    # A Sim(3) graph is written with the rigid part of its measurements and poses.
+    out = tmp_path / "sim3"
+    assert vo_main(["run", str(run["seq"]), "--frontend", "oracle", "--sim3", "--out", str(out), "--no-record",
+                    "--no-progress"]) == 0
+    graph, values = gtsam.readG2o(str(out / "graph.g2o"), True)
+    assert graph.size() == json.loads((out / "summary.json").read_text())["graph_edges"] and values.size() > 0
+    assert vo_main(["compare", str(out / "graph.g2o"), str(run["seq"]), "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["translation_pct"]["max"] < 1e-2
