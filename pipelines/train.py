@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="small", help="model preset: small | paper (default: small)")
+    parser.add_argument("--preset", default="small", help="model preset: small | medium (GPU) | paper | small_cnn (default: small)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="run folder: checkpoint.pt, metrics.csv")
     parser.add_argument("--steps", type=int, default=1000, help="train until this step (default: 1000)")
