@@ -143,6 +143,9 @@ class PoseHeadConfig:
     tanh: bool = True  # tanh at the final stage of the rotation branch (paper Table 4)
     hidden: int = 256
     pooling: PoolingMode = PoolingMode.ATTENTION
+    # Geometry first: the head's regressors give a residual rotation and translation on top of the classical
+    # conversion of the predicted rays (Procrustes + least-squares centre, no gradient through the solve).
+    geometric: bool = False
 
 
 @dataclass
@@ -306,7 +309,7 @@ def _small() -> ModelConfig:
         encoder=EncoderConfig(name=EncoderName.XFEAT, freeze=EncoderFreeze.ALL),
         dit=DiTConfig(depth=4, hidden=192, heads=6, mlp_ratio=4.0, image_index=ImageIndex.NONE),
         matching=MatchingConfig(enabled=True),
-        pose=PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=128),
+        pose=PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=128, geometric=True),
         render=RenderHeadConfig(hidden=128, heads=4, layers=1),
         loss=LossConfig(render_weight=0.0, flow_weight=1.0),
         image_size=128,
@@ -321,7 +324,7 @@ def _medium() -> ModelConfig:
     """The GPU-sized sibling of ``small``: 256 px (32×32 cells, 16×16 tokens), DiT 8 × 384."""
     cfg = _small()
     cfg.dit = DiTConfig(depth=8, hidden=384, heads=6, mlp_ratio=4.0, image_index=ImageIndex.NONE)
-    cfg.pose = PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=256)
+    cfg.pose = PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=256, geometric=True)
     cfg.render = RenderHeadConfig(hidden=256, heads=8, layers=2)
     cfg.image_size, cfg.grid_size = 256, 16
     cfg.preset = "medium"

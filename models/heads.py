@@ -6,7 +6,9 @@
   directions | the known patch-centre rays K⁻¹[u, v, 1] in the camera frame] and the translation from [moment
   features | predicted moments | predicted directions]; block 2 drops the patch-centre rays. Per-patch MLP →
   pooling over the camera's patches → MLP → quaternion (tanh at the final stage, then normalised) / camera
-  centre.
+  centre. With ``geometric`` the two regressors start at zero and give a residual on top of the classical
+  conversion of the same rays (rotation ⊗ residual quaternion, centre + residual): the head begins where
+  geometry is, and learns what geometry gets wrong.
 * :class:`RenderHead` (paper Fig. 3): a query pixel's Plücker ray → Fourier embedding → cross-attention to the
   window's DiT features (N·G² keys/values) → MLP → RGB in [0, 1].
 """
@@ -21,6 +23,7 @@ from torch import nn
 
 from models.config import PoolingMode, PoseBlock, PoseHeadConfig, RenderHeadConfig
 from models.dit import Mlp
+from vo.geometry import quat_multiply_wxyz, quat_wxyz_from_rotmat
 
 # --------------------------------------------------------------------------------------------- ray branches
 
@@ -95,10 +98,23 @@ class PoseHead(nn.Module):
         trans_in = feature_dim + 6
         self.rotation = _PooledRegressor(rot_in, cfg.hidden, 4, cfg.pooling)
         self.translation = _PooledRegressor(trans_in, cfg.hidden, 3, cfg.pooling)
-        # Start near the identity rotation (camera 0 of a normalised window is the identity).
+        # Start near the identity rotation (camera 0 of a normalised window is the identity); a geometric head
+        # starts exactly at the classical conversion (zero residual).
         with torch.no_grad():
             last = self.rotation.camera_mlp[-1]
             last.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+            if cfg.geometric:
+                last.weight.zero_()
+                self.translation.camera_mlp[-1].weight.zero_()
+                self.translation.camera_mlp[-1].bias.zero_()
+
+    def zero_residual(self) -> None:
+        """Make the regressors' outputs the identity residual (turning a trained head geometric)."""
+        with torch.no_grad():
+            self.rotation.camera_mlp[-1].weight.zero_()
+            self.rotation.camera_mlp[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+            self.translation.camera_mlp[-1].weight.zero_()
+            self.translation.camera_mlp[-1].bias.zero_()
 
     def forward(self, direction_features: torch.Tensor, directions: torch.Tensor, moment_features: torch.Tensor,
                 moments: torch.Tensor, patch_rays: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -114,7 +130,25 @@ class PoseHead(nn.Module):
             raw = torch.tanh(raw)
         quat_wxyz = F.normalize(raw, dim=-1, eps=1e-8)
         t = self.translation(torch.cat([moment_features, moments, d_unit], dim=-1))  # (B, N, 3)
+        if self.cfg.geometric:
+            quat_wxyz, t = self._on_geometry(quat_wxyz, t, directions, moments, patch_rays)
         return quat_wxyz, t
+
+    @staticmethod
+    def _on_geometry(quat_res: torch.Tensor, t_res: torch.Tensor, directions: torch.Tensor, moments: torch.Tensor,
+                     patch_rays: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Residuals composed with the classical conversion of the rays, solved in float64 without gradient."""
+        from vo.rays import camera_centre_from_rays, procrustes
+
+        if patch_rays is None:
+            raise ValueError("a geometric pose head needs patch_rays (the known intrinsics' patch-centre rays)")
+        with torch.no_grad():
+            rays = torch.cat([directions, moments], dim=-1).double()
+            d = F.normalize(rays[..., :3], dim=-1, eps=1e-9)
+            R0 = procrustes(d, patch_rays.double())  # (B, N, 3, 3) R_world_from_cam
+            c0 = camera_centre_from_rays(rays)  # (B, N, 3)
+            q0 = quat_wxyz_from_rotmat(R0).to(quat_res)
+        return F.normalize(quat_multiply_wxyz(q0, quat_res), dim=-1, eps=1e-8), c0.to(t_res) + t_res
 
 
 # --------------------------------------------------------------------------------------------- render head

@@ -668,3 +668,22 @@ def test_patch_embed_encoder_keeps_each_patch_content():
     with torch.no_grad():
         d = (enc(y) - f).abs().sum(1)  # (2, G, G)
     assert bool((d[:, 0, 0] > 1e-3).all()) and float(d.flatten(1)[:, 1:].max()) < 1e-5
+
+
+def test_a_geometric_pose_head_starts_at_the_classical_conversion_and_trains():
+    torch.manual_seed(0)
+    cfg = get_preset("small")
+    assert cfg.pose.geometric
+    net = CameraRayTokenNet(cfg).eval()
+    batch = random_window(np.random.default_rng(5), 2, 5, cfg.image_size, cfg.grid_size)
+    pred = net.predict(batch["images"], batch["K"])
+    R_head, R_cl = pred.T_world_from_cam_head[..., :3, :3], pred.T_world_from_cam_classical[..., :3, :3]
+    assert float(geodesic_angle_deg(R_head, R_cl).max()) < 1e-3
+    torch.testing.assert_close(pred.T_world_from_cam_head[..., :3, 3], pred.T_world_from_cam_classical[..., :3, 3],
+                               atol=1e-5, rtol=0)
+    # Its regressors still learn (the residual), from the first step.
+    net.train()
+    out = net(batch["images"], batch["K"])
+    compute_losses(out, batch, cfg)["geo"].backward()
+    last = net.pose_head.rotation.camera_mlp[-1].weight
+    assert last.grad is not None and float(last.grad.abs().sum()) > 0

@@ -233,6 +233,16 @@ def canonical_quat_wxyz(quat_wxyz: Array) -> Array:
     return q * sign[..., None]
 
 
+def quat_multiply_wxyz(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` wxyz quaternions: the rotation of ``R(a) @ R(b)``."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
 def quat_xyzw_from_wxyz(quat_wxyz: Array) -> Array:
     """Reorder (w, x, y, z) → (x, y, z, w)."""
     return quat_wxyz[..., [1, 2, 3, 0]]

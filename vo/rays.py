@@ -128,7 +128,7 @@ def camera_centre_from_rays(rays, weights=None):
     return torch.linalg.solve(A, b)[..., 0]
 
 
-def _procrustes(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+def procrustes(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
     """Rotation R ``(..., 3, 3)`` minimising Σ‖aᵢ − R bᵢ‖² for point sets ``(..., P, 3)``."""
     H = A.transpose(-1, -2) @ B  # Σ a bᵀ, (..., 3, 3)
     U, _, Vh = torch.linalg.svd(H)
@@ -150,7 +150,7 @@ def rotation_from_rays(dirs_world, K, uv):
     check_finite(dirs_world, "dirs_world")
     a = _unit_directions(dirs_world, "dirs_world")
     b = _camera_directions(K.to(a), _uv_like(uv, a))
-    return _procrustes(a, b.expand_as(a))
+    return procrustes(a, b.expand_as(a))
 
 
 @_numpy_in_torch
