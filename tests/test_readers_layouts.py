@@ -146,6 +146,8 @@ def test_seven_scenes_bad_inputs(tmp_path, rng, caplog):
     (seq / "frame-000001.pose.txt").write_text("-inf -inf -inf -inf\n" * 4)
     reader = open_sequence(seq)
     assert sorted(reader.ground_truth) == [0, 2] and "not finite" in caplog.text  # lost tracking: no GT
+    assert reader.warnings == [f"{seq}: 1 pose files are not finite (lost tracking): those frames have no ground "
+                               "truth"]
     (seq / "frame-000002.pose.txt").unlink()
     assert sorted(open_sequence(seq).ground_truth) == [0]
     (seq / "frame-000000.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
@@ -220,6 +222,18 @@ def test_colmap_camera_models_and_bad_inputs(tmp_path, rng):
         open_sequence(tmp_path / "b")
     assert_names(err, images_bin)
 
+    write_colmap(tmp_path / "p", rng)
+    cams = tmp_path / "p" / "sparse" / "0" / "cameras.txt"
+    cams.write_text("1 PINHOLE 64 48 50 52 32\n")
+    with pytest.raises(InputError, match="line 1: PINHOLE has 4 parameters, got 3") as err:
+        open_sequence(tmp_path / "p")
+    assert_names(err, cams)
+    cams.write_text("1 PINHOLE 64 48 50 52 32 24\n2 PINHOLE 64 48 60 52 32 24\n")
+    lines = (cams.parent / "images.txt").read_text().replace(" 1 frame2.jpg", " 2 frame2.jpg")
+    (cams.parent / "images.txt").write_text(lines)
+    with pytest.raises(InputError, match="another camera than frame1.jpg"):
+        open_sequence(tmp_path / "p")
+
     write_colmap(tmp_path / "m", rng)
     (tmp_path / "m" / "images" / "frame3.jpg").unlink()
     with pytest.raises(InputError, match="image frame3.jpg of the model is not in images/"):
@@ -240,6 +254,10 @@ def test_detect_new_layouts(tmp_path, rng):
     write_seven_scenes(tmp_path / "s", rng, n=1)
     write_colmap(tmp_path / "c", rng, n=1)
     assert {d: detect_format(tmp_path / d).value for d in "nsc"} == {"n": "nerf", "s": "7scenes", "c": "colmap"}
+    write_seven_scenes(tmp_path / "chess" / "seq-02", rng, n=1)
+    write_seven_scenes(tmp_path / "chess" / "seq-01", rng, n=1)
+    with pytest.raises(InputError, match=r"a 7-Scenes scene: pass one of its sequences \(seq-01, seq-02\)"):
+        open_sequence(tmp_path / "chess")
     (tmp_path / "e").mkdir()
     with pytest.raises(InputError, match="transforms_train.json, cam_traj_truth.txt, sparse/"):
         detect_format(tmp_path / "e")
@@ -283,6 +301,7 @@ def test_exif_focal_length_and_fov(tmp_path, rng, caplog):
     K = reader.intrinsics
     assert K.fx == K.fy == pytest.approx(28 * W / 36, abs=1e-12) and (K.cx, K.cy) == ((W - 1) / 2, (H - 1) / 2)
     assert "EXIF" in caplog.text and "28 mm (35 mm equivalent)" in caplog.text
+    assert len(reader.warnings) == 1 and "28 mm (35 mm equivalent)" in reader.warnings[0]  # kept for the summary
     write_jpegs(tmp_path / "plane", rng, {0x920A: 4.2, 0xA20E: 2000.0, 0xA210: 3})  # 2000 px per cm
     assert open_sequence(tmp_path / "plane").intrinsics.fx == pytest.approx(4.2 * 2000 / 10, abs=1e-9)
 
@@ -329,3 +348,22 @@ def test_vo_run_with_no_flag_at_all(tmp_path, rng):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["format"] == "7scenes" and summary["frames"] == 8 and "metrics" in summary
     assert len(list((tmp_path / "recordings").glob("office-seq-01-*.rrd"))) == 1
+
+
+def test_exif_guess_is_in_the_summary(tmp_path, rng):
+    from PIL import Image
+
+    from vo.api import run_vo
+    from vo.synth import SceneKind, SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=10, width=160, height=120, seed=4))
+    (tmp_path / "photos").mkdir()
+    for k, image in enumerate(seq.images):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = 35
+        Image.fromarray(image).save(tmp_path / "photos" / f"p{k}.jpg", exif=exif, quality=95)
+    from vo.odometry import KeyframePolicy, OdometryConfig
+
+    run = run_vo(tmp_path / "photos", "opencv", odometry=OdometryConfig(keyframes=KeyframePolicy.ALL),
+                 out_dir=tmp_path / "out", record=False)
+    assert any("EXIF" in w and "35 mm (35 mm equivalent)" in w for w in run.summary["warnings"])
