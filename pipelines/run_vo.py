@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--frontend", choices=["network", "opencv", "oracle"], default="network",
                     help="window estimator: the network (default), classical OpenCV features, or ground truth")
     fe.add_argument("--checkpoint", type=Path, default=None, help="model checkpoint (default: the shipped one)")
+    fe.add_argument("--network-input", choices=["pad", "crop"], default="pad",
+                    help="network front-end: each frame padded to a square (default) or its centred square")
     fe.add_argument("--pose-source", choices=["head", "classical"], default="head",
                     help="network poses from the pose head or from the classical conversion of its rays")
     fe.add_argument("--window", type=int, default=None, help="frames per window (default: the model's maximum, 8)")
@@ -115,7 +117,8 @@ def frontend_options(args: argparse.Namespace):
     from vo.api import FrontendOptions
 
     return FrontendOptions(args.frontend, window=args.window, checkpoint=args.checkpoint,
-                           pose_source=args.pose_source, device=args.device, render=not args.no_record,
+                           pose_source=args.pose_source, network_input=args.network_input, device=args.device,
+                           render=not args.no_record,
                            features=args.features, geometry=args.geometry, max_features=args.max_features,
                            refine=getattr(args, "refine", "none"))
 

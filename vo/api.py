@@ -48,7 +48,8 @@ class Frontend(StrEnum):
 class FrontendOptions:
     """Which window estimator, and its settings. ``window``: frames per window (default the model's maximum,
     8). Network: ``checkpoint`` (default the shipped one), ``pose_source`` (``head`` | ``classical``),
-    ``device``, ``render`` (render-head views for the recording). Classical: ``features`` (``klt`` | ``orb`` |
+    ``device``, ``render`` (render-head views for the recording), ``network_input`` (``crop``: the centred square
+    of each frame, as the square views it was trained on | ``pad``: the whole frame padded to a square). Classical: ``features`` (``klt`` | ``orb`` |
     ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``. Any: ``refine``
     (``none`` | ``ba``: local bundle adjustment of each window)."""
 
@@ -58,6 +59,7 @@ class FrontendOptions:
     pose_source: str = "head"
     device: str = "cpu"
     render: bool = True
+    network_input: str = "pad"
     features: str = "klt"
     geometry: str = "poselib"
     max_features: int = 2000
@@ -107,8 +109,14 @@ def _window_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
     if options.window is not None and options.window > model.cfg.max_images:
         raise ConfigError(f"--window must be in 2…{model.cfg.max_images} for the model {path} "
                           f"(its maximum window), got {options.window}")
-    est = NetworkWindowEstimator(model, options.window, PoseSource(options.pose_source), device=options.device,
-                                 render_every=8 if options.render else 0)
+    from vo.preprocess import PreprocessMode
+
+    try:
+        mode = PreprocessMode(options.network_input)
+    except ValueError:
+        raise ConfigError(f"network_input must be 'crop' or 'pad', got {options.network_input!r}") from None
+    est = NetworkWindowEstimator(model, options.window, PoseSource(options.pose_source), mode=mode,
+                                 device=options.device, render_every=8 if options.render else 0)
     return est, f"{path.stem}-{options.pose_source}"
 
 
