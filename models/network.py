@@ -114,7 +114,15 @@ class CameraRayTokenNet(nn.Module):
         if bool((K[..., 0, 0] <= 0).any()) or bool((K[..., 1, 1] <= 0).any()):
             raise ValueError("K must have positive focal lengths")
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None) -> RayTokenOutput:
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Encoder features of images ``(M, 3, S, S)`` → ``(M, C, h, w)`` (G×G, or the descriptor cells)."""
+        if images.requires_grad or any(p.requires_grad for p in self.encoder.parameters()):
+            return self.encoder(images)
+        with torch.no_grad():  # a frozen encoder needs no activations kept for backward
+            return self.encoder(images)
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None,
+                features: torch.Tensor | None = None) -> RayTokenOutput:
         """Predict rays and poses of B windows.
 
         Args:
@@ -122,16 +130,14 @@ class CameraRayTokenNet(nn.Module):
             K: ``(B, N, 3, 3)`` intrinsics in pixels of the S×S input.
             render_rays: pixels per camera to render for L_render; None: ``cfg.loss.render_rays_per_image`` in
                 training mode when the render loss is on, else 0.
+            features: ``(B·N, C, h, w)`` = :meth:`encode` of the images, when the caller has them already (a
+                sliding window shares frames with the previous one).
         """
         self.check_inputs(images, K)
         cfg = self.cfg
         B, N = images.shape[:2]
         P = cfg.num_patches
-        if images.requires_grad or any(p.requires_grad for p in self.encoder.parameters()):
-            feats = self.encoder(images.flatten(0, 1))  # (B·N, C, G, G)
-        else:
-            with torch.no_grad():  # a frozen encoder needs no activations kept for backward
-                feats = self.encoder(images.flatten(0, 1))
+        feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, C, h, w)
         evidence = None
         if self.matcher is not None:
             evidence = self.matcher(feats.reshape(B, N, *feats.shape[1:]), K)  # cells (B, N, 64, Hc, Wc) → tokens

@@ -143,3 +143,13 @@ def test_the_poses_depend_on_the_images(estimator):
     out = model(images, K, render_rays=0)
     out.T_world_from_cam[0, 1:, :3, :].sum().backward()
     assert float(images.grad.abs().sum()) > 1e-2
+
+
+def test_sliding_windows_reuse_encoder_features_without_changing_the_poses(estimator):
+    frames = _walk_frames(5, n=12)
+    fresh = NetworkWindowEstimator(estimator.model)
+    fresh.estimate(frames[0:8])
+    shared = fresh.estimate(frames[4:12])  # frames 4…7 come from the cache
+    alone = NetworkWindowEstimator(estimator.model).estimate(frames[4:12])
+    np.testing.assert_array_equal(shared.T_win_from_cam, alone.T_win_from_cam)
+    assert sorted(fresh._cache) == list(range(4, 12))  # frames that left the window are dropped
