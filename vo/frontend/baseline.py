@@ -43,7 +43,10 @@ def frame_to_frame_vo(frames: Iterable[Frame], features: FeatureKind | str = Fea
                 a = prev[0][[m.queryIdx for m in good]]
                 b = pts[[m.trainIdx for m in good]]
                 K = frame.intrinsics.K
-                E, mask = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, threshold_px)
+                try:  # the 5-point solver can throw on degenerate samples: that pair has no geometry
+                    E, mask = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, threshold_px)
+                except cv2.error:
+                    E = None
                 if E is not None and E.shape == (3, 3):
                     _, R, t, _ = cv2.recoverPose(E, a, b, K, mask=mask)
                     T_step = se3_inverse(se3_from_Rt(R, t.reshape(3)))  # T_prev_from_cur, unit length
