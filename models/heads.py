@@ -142,6 +142,8 @@ class PoseHead(nn.Module):
 
         if patch_rays is None:
             raise ValueError("a geometric pose head needs patch_rays (the known intrinsics' patch-centre rays)")
+        if directions.device.type == "meta":  # shapes only (FLOP counting): the 3×3 solves cost nothing
+            return quat_res, t_res
         with torch.no_grad():
             rays = torch.cat([directions, moments], dim=-1).double()
             d = F.normalize(rays[..., :3], dim=-1, eps=1e-9)
