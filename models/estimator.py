@@ -45,25 +45,27 @@ class NetworkWindowEstimator:
         self.device = torch.device(device)
         self.render_every = render_every
         self.windows = 0
-        self._cache: dict[int, tuple[tuple[np.ndarray, np.ndarray], torch.Tensor]] = {}
+        self._cache: dict[tuple, tuple[tuple[np.ndarray, np.ndarray], torch.Tensor]] = {}
 
     @torch.no_grad()
     def estimate(self, frames: list[Frame]) -> WindowEstimate:
         t0 = time.perf_counter()
         S = self.cfg.image_size
-        # Frames shared with the previous window keep their pre-processed image and encoder features.
-        self._cache = {i: v for i, v in self._cache.items() if i in {f.index for f in frames}}
-        prepared = [self._cache[f.index][0] if f.index in self._cache
-                    else prepare_image(f.image, f.intrinsics.K, S, self.mode) for f in frames]
+        # Frames shared with the previous window keep their pre-processed image and encoder features; the key
+        # includes a sample of the pixels, so another frame under the same index is never taken for it.
+        keys = [(f.index, f.timestamp, hash(f.image[::16, ::16].tobytes())) for f in frames]
+        self._cache = {k: v for k, v in self._cache.items() if k in set(keys)}
+        prepared = [self._cache[k][0] if k in self._cache else prepare_image(f.image, f.intrinsics.K, S, self.mode)
+                    for k, f in zip(keys, frames, strict=True)]
         images = images_to_tensor([p[0] for p in prepared])[None].to(self.device)  # (1, N, 3, S, S)
         K = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32, device=self.device)[None]
         t1 = time.perf_counter()
-        new = [k for k, f in enumerate(frames) if f.index not in self._cache]
+        new = [j for j, k in enumerate(keys) if k not in self._cache]
         if new:
             feats = self.model.encode(images[0, new])  # (M, C, h, w)
-            for j, k in enumerate(new):
-                self._cache[frames[k].index] = (prepared[k], feats[j])
-        features = torch.stack([self._cache[f.index][1] for f in frames])  # (N, C, h, w)
+            for i, j in enumerate(new):
+                self._cache[keys[j]] = (prepared[j], feats[i])
+        features = torch.stack([self._cache[k][1] for k in keys])  # (N, C, h, w)
         out = self.model(images, K, render_rays=0, features=features)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()

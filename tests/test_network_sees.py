@@ -78,7 +78,7 @@ def test_copies_of_a_real_frame_give_identity(estimator, vo_data):
 # windows: see the README). The strict xfail turns into a failure the day the target is met, so the bound
 # gets tightened then.
 PERMUTATION_TARGET_DEG = 2.0
-PERMUTATION_BOUND_DEG = 15.0
+PERMUTATION_BOUND_DEG = 10.0  # measured 6.8° for the shipped checkpoint
 
 
 def _permutation_error_deg(estimator) -> float:
@@ -152,4 +152,9 @@ def test_sliding_windows_reuse_encoder_features_without_changing_the_poses(estim
     shared = fresh.estimate(frames[4:12])  # frames 4…7 come from the cache
     alone = NetworkWindowEstimator(estimator.model).estimate(frames[4:12])
     np.testing.assert_array_equal(shared.T_win_from_cam, alone.T_win_from_cam)
-    assert sorted(fresh._cache) == list(range(4, 12))  # frames that left the window are dropped
+    assert sorted(k[0] for k in fresh._cache) == list(range(4, 12))  # frames that left the window are dropped
+    # Another frame under an index already seen is not taken from the cache.
+    other = _walk_frames(8, n=12)
+    again = fresh.estimate(other[4:12])
+    np.testing.assert_array_equal(again.T_win_from_cam,
+                                  NetworkWindowEstimator(estimator.model).estimate(other[4:12]).T_win_from_cam)
