@@ -11,7 +11,7 @@ import torch
 
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
-from vo.geometry import se3_from_Rt, so3_exp
+from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
 from vo.odometry import WindowEstimate
 from vo.preprocess import PreprocessMode, images_to_tensor, prepare_image
 
@@ -45,21 +45,33 @@ class NetworkWindowEstimator:
         self.device = torch.device(device)
         self.render_every = render_every
         self.windows = 0
+        self._cache: dict[tuple, tuple[tuple[np.ndarray, np.ndarray], torch.Tensor]] = {}
 
     @torch.no_grad()
     def estimate(self, frames: list[Frame]) -> WindowEstimate:
         t0 = time.perf_counter()
         S = self.cfg.image_size
-        prepared = [prepare_image(f.image, f.intrinsics.K, S, self.mode) for f in frames]
+        # Frames shared with the previous window keep their pre-processed image and encoder features; the key
+        # includes a sample of the pixels, so another frame under the same index is never taken for it.
+        keys = [(f.index, f.timestamp, hash(f.image[::16, ::16].tobytes())) for f in frames]
+        self._cache = {k: v for k, v in self._cache.items() if k in set(keys)}
+        prepared = [self._cache[k][0] if k in self._cache else prepare_image(f.image, f.intrinsics.K, S, self.mode)
+                    for k, f in zip(keys, frames, strict=True)]
         images = images_to_tensor([p[0] for p in prepared])[None].to(self.device)  # (1, N, 3, S, S)
         K = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32, device=self.device)[None]
         t1 = time.perf_counter()
-        out = self.model(images, K, render_rays=0)
+        new = [j for j, k in enumerate(keys) if k not in self._cache]
+        if new:
+            feats = self.model.encode(images[0, new])  # (M, C, h, w)
+            for i, j in enumerate(new):
+                self._cache[keys[j]] = (prepared[j], feats[i])
+        features = torch.stack([self._cache[k][1] for k in keys])  # (N, C, h, w)
+        out = self.model(images, K, render_rays=0, features=features)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()
         else:
             T = self.model.classical_poses(out, K)[0]
-        T = _orthonormalised(T.cpu().numpy())
+        T = orthonormalised_pose(T.cpu().numpy())  # float32-rounded rotations back onto SO(3)
         t2 = time.perf_counter()
         est = WindowEstimate([f.index for f in frames], T, rays=out.rays[0].double().cpu().numpy(),
                              grid_size=self.cfg.grid_size,
@@ -73,13 +85,6 @@ class NetworkWindowEstimator:
             est.timings["render"] = time.perf_counter() - t2
         self.windows += 1
         return est
-
-
-def _orthonormalised(T: np.ndarray) -> np.ndarray:
-    """Project float32-rounded rotations back onto SO(3) (SVD) so downstream checks see exact rotations."""
-    U, _, Vt = np.linalg.svd(T[:, :3, :3])
-    R = U @ Vt
-    return se3_from_Rt(R, T[:, :3, 3])
 
 
 def _novel_view(T: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from models.config import ModelConfig
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
+from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
 
@@ -44,6 +45,7 @@ class RayTokenOutput:
     T_world_from_cam: torch.Tensor | None = None  # (B, N, 4, 4) from the pose head
     render_uv: torch.Tensor | None = None  # (B, N, R, 2) integer pixel coordinates sampled for L_render
     render_rgb: torch.Tensor | None = None  # (B, N, R, 3) predicted colours at render_uv
+    evidence: MatchEvidence | None = None  # the cross-frame matching, when the model has it
 
     @property
     def directions(self) -> torch.Tensor:
@@ -72,7 +74,10 @@ class CameraRayTokenNet(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.encoder = build_encoder(cfg, load_weights=load_pretrained)
-        self.dit = RayDiT(cfg.dit, self.encoder.out_dim, cfg.grid_size)
+        self.matcher = (CrossFrameMatcher(cfg.matching, self.encoder.out_dim, cfg.image_size, cfg.grid_size)
+                        if cfg.matching.enabled else None)
+        token_dim = self.matcher.out_dim if self.matcher is not None else self.encoder.out_dim
+        self.dit = RayDiT(cfg.dit, token_dim, cfg.grid_size)
         branch_dim = cfg.dit.branch_hidden or cfg.dit.hidden
         self.ray_branches = RayBranches(cfg.dit.hidden, branch_dim, cfg.dit.branch_layers)
         self.pose_head = PoseHead(cfg.pose, branch_dim) if cfg.pose_head else None
@@ -109,7 +114,15 @@ class CameraRayTokenNet(nn.Module):
         if bool((K[..., 0, 0] <= 0).any()) or bool((K[..., 1, 1] <= 0).any()):
             raise ValueError("K must have positive focal lengths")
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None) -> RayTokenOutput:
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Encoder features of images ``(M, 3, S, S)`` → ``(M, C, h, w)`` (G×G, or the descriptor cells)."""
+        if images.requires_grad or any(p.requires_grad for p in self.encoder.parameters()):
+            return self.encoder(images)
+        with torch.no_grad():  # a frozen encoder needs no activations kept for backward
+            return self.encoder(images)
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None,
+                features: torch.Tensor | None = None) -> RayTokenOutput:
         """Predict rays and poses of B windows.
 
         Args:
@@ -117,20 +130,26 @@ class CameraRayTokenNet(nn.Module):
             K: ``(B, N, 3, 3)`` intrinsics in pixels of the S×S input.
             render_rays: pixels per camera to render for L_render; None: ``cfg.loss.render_rays_per_image`` in
                 training mode when the render loss is on, else 0.
+            features: ``(B·N, C, h, w)`` = :meth:`encode` of the images, when the caller has them already (a
+                sliding window shares frames with the previous one).
         """
         self.check_inputs(images, K)
         cfg = self.cfg
         B, N = images.shape[:2]
         P = cfg.num_patches
-        if any(p.requires_grad for p in self.encoder.parameters()):
-            feats = self.encoder(images.flatten(0, 1))  # (B·N, C, G, G)
+        feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, C, h, w)
+        evidence = None
+        if self.matcher is not None:
+            evidence = self.matcher(feats.reshape(B, N, *feats.shape[1:]), K)  # cells (B, N, 64, Hc, Wc) → tokens
+            d0 = evidence.initial_directions  # (B, N, P, 3)
+            dit_features = self.dit(evidence.tokens, torch.cat([d0, torch.zeros_like(d0)], dim=-1))
         else:
-            with torch.no_grad():  # a frozen encoder needs no activations kept for backward
-                feats = self.encoder(images.flatten(0, 1))
-        feats = feats.flatten(2).transpose(1, 2).reshape(B, N, P, -1)  # (B, N, P, C), row-major patches
-        dit_features = self.dit(feats)  # (B, N, P, hidden)
+            feats = feats.flatten(2).transpose(1, 2).reshape(B, N, P, -1)  # (B, N, P, C), row-major patches
+            dit_features = self.dit(feats)  # (B, N, P, hidden)
         fd, d, fm, m = self.ray_branches(dit_features)
-        out = RayTokenOutput(torch.cat([d, m], dim=-1), dit_features, fd, fm)
+        if evidence is not None and cfg.matching.residual_rays:
+            d = d + evidence.initial_directions
+        out = RayTokenOutput(torch.cat([d, m], dim=-1), dit_features, fd, fm, evidence=evidence)
         if self.pose_head is not None:
             K_f = K.to(d)
             patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame

@@ -233,6 +233,16 @@ def canonical_quat_wxyz(quat_wxyz: Array) -> Array:
     return q * sign[..., None]
 
 
+def quat_multiply_wxyz(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` wxyz quaternions: the rotation of ``R(a) @ R(b)``."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
 def quat_xyzw_from_wxyz(quat_wxyz: Array) -> Array:
     """Reorder (w, x, y, z) → (x, y, z, w)."""
     return quat_wxyz[..., [1, 2, 3, 0]]
@@ -249,6 +259,19 @@ def rotmat_from_quat_xyzw(quat_xyzw: Array) -> Array:
 
 def quat_xyzw_from_rotmat(R: Array) -> Array:
     return quat_xyzw_from_wxyz(quat_wxyz_from_rotmat(R))
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest ``M`` ``(..., 3, 3)`` in the Frobenius norm (SVD projection with det = +1)."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
+
+
+def orthonormalised_pose(T: np.ndarray) -> np.ndarray:
+    """``T`` ``(..., 4, 4)`` with its rotation block replaced by the nearest rotation."""
+    return se3_from_Rt(nearest_rotation(T[..., :3, :3]), T[..., :3, 3])
 
 
 # --------------------------------------------------------------------------------------------- SE(3)

@@ -27,6 +27,7 @@ __all__ = ["DataKind", "DataOptions", "DataSpec", "EvalScenes", "build_source", 
 
 class DataKind(StrEnum):
     SYNTHETIC = "synthetic"
+    SYNTHETIC_WALK = "synthetic-walk"  # evaluation only: hand-held walks through rooms
     CO3D = "co3d"
     NERF = "nerf"
     SEQ = "seq"
@@ -45,9 +46,9 @@ class DataSpec:
         try:
             k = DataKind(kind.strip().lower())
         except ValueError:
-            raise ConfigError(f"unknown data source {text!r}: use synthetic, co3d:ROOT, nerf:PATH or "
-                              "seq:PATH") from None
-        if k is not DataKind.SYNTHETIC and not arg:
+            raise ConfigError(f"unknown data source {text!r}: use synthetic, synthetic-walk:SEEDS, co3d:ROOT, "
+                              "nerf:PATH or seq:PATH") from None
+        if k not in (DataKind.SYNTHETIC, DataKind.SYNTHETIC_WALK) and not arg:
             raise ConfigError(f"data source {text!r} needs a path: {k.value}:PATH")
         return DataSpec(k, arg or None)
 
@@ -78,6 +79,7 @@ class DataOptions:
     co3d_filters: Co3dFilters = field(default_factory=Co3dFilters)
     max_stride: int = 4
     cache_max_side: int | None = None
+    synthetic_depth: bool = False  # render depth for ground-truth correspondences (the flow loss)
 
     def to_dict(self) -> dict:
         cats = self.co3d_categories
@@ -85,7 +87,7 @@ class DataOptions:
                 "co3d_categories": cats if cats is None or isinstance(cats, str) else list(cats),
                 "co3d_subset": self.co3d_subset,
                 "co3d_filters": self.co3d_filters.to_dict(), "max_stride": self.max_stride,
-                "cache_max_side": self.cache_max_side}
+                "cache_max_side": self.cache_max_side, "synthetic_depth": self.synthetic_depth}
 
 
 def build_source(spec: DataSpec | str, image_size: int, options: DataOptions | None = None,
@@ -94,11 +96,14 @@ def build_source(spec: DataSpec | str, image_size: int, options: DataOptions | N
     spec = spec if isinstance(spec, DataSpec) else DataSpec.parse(spec)
     options = options or DataOptions()
     cache = options.cache_max_side or 2 * image_size
+    if spec.kind is DataKind.SYNTHETIC_WALK:
+        raise ConfigError(f"training data {spec}: synthetic-walk is an evaluation set; train on synthetic "
+                          "(--object-ratio sets the share of orbits and walks)")
     if spec.kind is DataKind.SYNTHETIC:
         if spec.arg is not None:
             raise ConfigError(f"training data {spec}: synthetic windows are drawn on the fly, "
                               "without a seed range")
-        return SyntheticSource(image_size, options.object_ratio)
+        return SyntheticSource(image_size, options.object_ratio, depth=options.synthetic_depth)
     if spec.kind is DataKind.CO3D:
         filters = dataclasses.replace(options.co3d_filters, min_frames=frames_per_window)
         cats = options.co3d_categories or "seen"
@@ -147,9 +152,10 @@ def load_eval_scenes(spec: DataSpec | str, image_size: int, *, options: DataOpti
     spec = spec if isinstance(spec, DataSpec) else DataSpec.parse(spec)
     options = options or DataOptions()
     cache = options.cache_max_side or 2 * image_size
-    if spec.kind is DataKind.SYNTHETIC:
+    if spec.kind in (DataKind.SYNTHETIC, DataKind.SYNTHETIC_WALK):
         seeds = _seed_range(spec.arg)
-        scenes = synthetic_scenes(seeds, image_size, synthetic_frames)
+        kind = "trajectory" if spec.kind is DataKind.SYNTHETIC_WALK else "object"
+        scenes = synthetic_scenes(seeds, cache, synthetic_frames, kind)  # rendered finer, resized per method
         return EvalScenes(scenes, {}, {"source": str(spec), "scenes": len(scenes),
                                        "frames_per_scene": synthetic_frames})
     if spec.kind is DataKind.CO3D:
