@@ -82,8 +82,10 @@ def main(args: argparse.Namespace) -> int:
 
             raise ConfigError("--save records camera sets; --data pairs:FILE has none to record")
         result = evaluate_pairs_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
-                                           no_motion=args.no_motion, images_dir=args.images, device=args.device,
-                                           progress=not args.no_progress)
+                                           no_motion=args.no_motion or args.baselines, images_dir=args.images,
+                                           device=args.device, progress=not args.no_progress,
+                                           slot_mean=args.slot_mean or args.baselines,
+                                           opencv=args.opencv or args.baselines)
     else:
         result = evaluate_checkpoint(args.data, args.checkpoint, baseline_checkpoint=args.baseline_checkpoint,
                                      options=options, data_options=data_options,
