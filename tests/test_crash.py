@@ -99,7 +99,9 @@ def test_sigkilled_vo_run_keeps_earlier_results_and_readable_partials(sequence, 
             assert json.loads((out / "summary.json").read_text())["frames"] == FRAMES
             continue
         assert rrd.read_bytes() == rrd_before  # the earlier recording is untouched
-        if partial_tum.exists():
+        if partial_tum.exists() and any(l.strip() and not l.startswith(b"#")
+                                        for l in partial_tum.read_bytes().splitlines()):
+            # (killed before the first window left the file with its header only: nothing to read yet)
             ts, T = read_tum(partial_tum)
             n = len(ts)
             assert lines_in(out / "trajectory.partial.kitti") in (n, n - 1)  # tum is written first
