@@ -40,6 +40,7 @@ __all__ = [
     "ModelConfig",
     "Normalization",
     "PoseBlock",
+    "PoseGeometry",
     "PoseHeadConfig",
     "PoolingMode",
     "PRESETS",
@@ -65,6 +66,13 @@ class EncoderFreeze(StrEnum):
 class CnnNorm(StrEnum):
     GROUP = "group"
     BATCH = "batch"
+
+
+class PoseGeometry(StrEnum):
+    """Where a geometric pose head starts."""
+
+    RAYS = "rays"  # the classical conversion of the predicted rays (Procrustes + least-squares centre)
+    MATCHES = "matches"  # a robust two-view solve on the encoder's matches (models/match_geometry.py)
 
 
 class PoseBlock(StrEnum):
@@ -146,6 +154,7 @@ class PoseHeadConfig:
     # Geometry first: the head's regressors give a residual rotation and translation on top of the classical
     # conversion of the predicted rays (Procrustes + least-squares centre, no gradient through the solve).
     geometric: bool = False
+    geometry: PoseGeometry = PoseGeometry.RAYS  # what a geometric head starts from
 
 
 @dataclass
@@ -233,6 +242,8 @@ class ModelConfig:
             raise ConfigError("matching feeds initial rays to the DiT: dit.ray_channels must be 6")
         if self.loss.flow_weight > 0 and not self.matching.enabled:
             raise ConfigError("loss.flow_weight > 0 needs matching.enabled = True")
+        if self.pose.geometric and self.pose.geometry is PoseGeometry.MATCHES and enc.name is not EncoderName.XFEAT:
+            raise ConfigError("pose.geometry = matches needs the matching descriptors of encoder.name = xfeat")
         if self.matching.radius < 0 or self.matching.softargmax_radius < 0 or self.matching.temperature <= 0:
             raise ConfigError("matching.radius and softargmax_radius must be >= 0 and temperature > 0")
         return self
@@ -309,10 +320,11 @@ def _small() -> ModelConfig:
         encoder=EncoderConfig(name=EncoderName.XFEAT, freeze=EncoderFreeze.ALL),
         dit=DiTConfig(depth=4, hidden=192, heads=6, mlp_ratio=4.0, image_index=ImageIndex.NONE),
         matching=MatchingConfig(enabled=True),
-        pose=PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=128, geometric=True),
+        pose=PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=128, geometric=True,
+                            geometry=PoseGeometry.MATCHES),
         render=RenderHeadConfig(hidden=128, heads=4, layers=1),
         loss=LossConfig(render_weight=0.0, flow_weight=1.0),
-        image_size=128,
+        image_size=256,
         grid_size=8,
         max_images=8,
         normalization=Normalization.SEQUENCE,
@@ -324,7 +336,8 @@ def _medium() -> ModelConfig:
     """The GPU-sized sibling of ``small``: 256 px (32×32 cells, 16×16 tokens), DiT 8 × 384."""
     cfg = _small()
     cfg.dit = DiTConfig(depth=8, hidden=384, heads=6, mlp_ratio=4.0, image_index=ImageIndex.NONE)
-    cfg.pose = PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=256, geometric=True)
+    cfg.pose = PoseHeadConfig(block=PoseBlock.BLOCK1, tanh=True, hidden=256, geometric=True,
+                              geometry=PoseGeometry.MATCHES)
     cfg.render = RenderHeadConfig(hidden=256, heads=8, layers=2)
     cfg.image_size, cfg.grid_size = 256, 16
     cfg.preset = "medium"

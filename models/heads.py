@@ -23,6 +23,7 @@ from torch import nn
 
 from models.config import PoolingMode, PoseBlock, PoseHeadConfig, RenderHeadConfig
 from models.dit import Mlp
+from models.match_geometry import MatchGeometry
 from vo.geometry import quat_multiply_wxyz, quat_wxyz_from_rotmat
 
 # --------------------------------------------------------------------------------------------- ray branches
@@ -117,8 +118,11 @@ class PoseHead(nn.Module):
             self.translation.camera_mlp[-1].bias.zero_()
 
     def forward(self, direction_features: torch.Tensor, directions: torch.Tensor, moment_features: torch.Tensor,
-                moments: torch.Tensor, patch_rays: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """All inputs ``(B, N, P, ·)``; ``patch_rays`` are unit camera-frame rays of the patch centres (block 1)."""
+                moments: torch.Tensor, patch_rays: torch.Tensor | None,
+                geometry: MatchGeometry | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """All inputs ``(B, N, P, ·)``; ``patch_rays`` are unit camera-frame rays of the patch centres (block 1).
+
+        ``geometry``: a geometric head's start where its solve held (else the rays' classical conversion)."""
         d_unit = F.normalize(directions, dim=-1, eps=1e-6)
         rot_in = [direction_features, d_unit]
         if self.cfg.block is PoseBlock.BLOCK1:
@@ -131,12 +135,13 @@ class PoseHead(nn.Module):
         quat_wxyz = F.normalize(raw, dim=-1, eps=1e-8)
         t = self.translation(torch.cat([moment_features, moments, d_unit], dim=-1))  # (B, N, 3)
         if self.cfg.geometric:
-            quat_wxyz, t = self._on_geometry(quat_wxyz, t, directions, moments, patch_rays)
+            quat_wxyz, t = self._on_geometry(quat_wxyz, t, directions, moments, patch_rays, geometry)
         return quat_wxyz, t
 
     @staticmethod
     def _on_geometry(quat_res: torch.Tensor, t_res: torch.Tensor, directions: torch.Tensor, moments: torch.Tensor,
-                     patch_rays: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+                     patch_rays: torch.Tensor | None, geometry: MatchGeometry | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Residuals composed with the classical conversion of the rays, solved in float64 without gradient."""
         from vo.rays import camera_centre_from_rays, procrustes
 
@@ -149,6 +154,10 @@ class PoseHead(nn.Module):
             d = F.normalize(rays[..., :3], dim=-1, eps=1e-9)
             R0 = procrustes(d, patch_rays.double())  # (B, N, 3, 3) R_world_from_cam
             c0 = camera_centre_from_rays(rays)  # (B, N, 3)
+            if geometry is not None:
+                dev = R0.device
+                R0 = torch.where(geometry.solved.to(dev)[..., None, None], geometry.R_world_from_cam.to(R0), R0)
+                c0 = torch.where(geometry.scaled.to(dev)[..., None], geometry.centres.to(c0), c0)
             q0 = quat_wxyz_from_rotmat(R0).to(quat_res)
         return F.normalize(quat_multiply_wxyz(q0, quat_res), dim=-1, eps=1e-8), c0.to(t_res) + t_res
 

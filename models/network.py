@@ -18,10 +18,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from models.config import ModelConfig
+from models.config import ModelConfig, PoseGeometry
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
+from models.match_geometry import MatchGeometry, match_geometry
 from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
@@ -46,6 +47,7 @@ class RayTokenOutput:
     render_uv: torch.Tensor | None = None  # (B, N, R, 2) integer pixel coordinates sampled for L_render
     render_rgb: torch.Tensor | None = None  # (B, N, R, 3) predicted colours at render_uv
     evidence: MatchEvidence | None = None  # the cross-frame matching, when the model has it
+    geometry: MatchGeometry | None = None  # the pose head's robust start, when it starts from the matches
 
     @property
     def directions(self) -> torch.Tensor:
@@ -153,7 +155,11 @@ class CameraRayTokenNet(nn.Module):
         if self.pose_head is not None:
             K_f = K.to(d)
             patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame
-            quat, t = self.pose_head(fd, d, fm, m, patch_rays)
+            geometry = None
+            if cfg.pose.geometric and cfg.pose.geometry is PoseGeometry.MATCHES and images.device.type != "meta":
+                geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
+            out.geometry = geometry
+            quat, t = self.pose_head(fd, d, fm, m, patch_rays, geometry)
             out.quat_wxyz, out.t = quat, t
             out.T_world_from_cam = se3_from_Rt(rotmat_from_unit_quat_wxyz(quat), t)  # (B, N, 4, 4)
         if render_rays is None:

@@ -68,7 +68,8 @@ def test_reference_matches_of_a_sideways_step_in_front_of_a_wall():
 def walk_window():
     from vo.synth import sample_window
 
-    return sample_window(7, "trajectory", n_frames=6, size=128, stride_range=(2, 2), depth=True)
+    return sample_window(7, "trajectory", n_frames=6, size=get_preset("small").image_size, stride_range=(2, 2),
+                         depth=True)
 
 
 def _evidence(window, cfg):
@@ -86,7 +87,7 @@ def test_pretrained_matching_finds_the_ground_truth_correspondences(walk_window)
     K = np.broadcast_to(walk_window.K, (6, 3, 3))
     uv_gt, valid = reference_matches(walk_window.depth, K, walk_window.T_world_from_cam, 8)
     err = np.linalg.norm(ev.match_uv[0].numpy() - uv_gt, axis=-1)[valid > 0]
-    motion = np.linalg.norm(uv_gt - cell_centres_px(16).numpy(), axis=-1)[valid > 0]
+    motion = np.linalg.norm(uv_gt - cell_centres_px(cfg.image_size // 8).numpy(), axis=-1)[valid > 0]
     assert np.median(motion) > 2.0  # the frames do move
     assert np.median(err) < 0.5 * np.median(motion) and np.median(err) < 4.0
 
@@ -98,3 +99,78 @@ def test_a_copy_of_the_reference_has_exactly_zero_flow(walk_window):
     assert float(ev.flow_px.abs().max()) == 0.0
     # Tokens of the copies are the reference's tokens, and their initial rays the patch rays of the reference.
     torch.testing.assert_close(ev.tokens[0, 1:], ev.tokens[0, :1].expand(5, -1, -1), rtol=0, atol=0)
+
+
+# --------------------------------------------------------------------------------------------- match geometry
+
+
+def _geometry(window, images=None):
+    from models.match_geometry import match_geometry
+
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    imgs = window.images if images is None else images
+    x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float()[None] / 255  # (1, N, 3, S, S)
+    K = torch.from_numpy(np.broadcast_to(window.K, (len(imgs), 3, 3)).copy())[None]
+    with torch.no_grad():
+        desc = net.encoder(x.flatten(0, 1))
+    return match_geometry(desc.reshape(1, len(imgs), *desc.shape[1:]), x, K)
+
+
+def _rot_err_deg(Ra, Rb):
+    return np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
+
+
+def test_match_geometry_recovers_a_walk_windows_poses(walk_window):
+    from vo.normalize import normalize_sequence
+
+    g = _geometry(walk_window)
+    T, _ = normalize_sequence(walk_window.T_world_from_cam)
+    assert bool(g.solved.all()) and bool(g.scaled.all())
+    rot = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 6)]
+    true_rot = [_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in range(1, 6)]
+    centre = np.linalg.norm(g.centres[0].numpy() - T[:, :3, 3], axis=-1)
+    assert max(true_rot) > 2.0  # the window does turn
+    assert max(rot) < 0.5, rot
+    assert centre.max() < 0.1, centre
+    np.testing.assert_allclose(np.linalg.norm(g.centres[0].numpy(), axis=-1).max(), 1.0)  # sequence scale
+
+
+def test_match_geometry_of_copies_is_the_identity(walk_window):
+    g = _geometry(walk_window, np.repeat(walk_window.images[:1], 6, axis=0))
+    assert bool(g.solved.all())
+    np.testing.assert_array_equal(g.R_world_from_cam[0].numpy(), np.tile(np.eye(3), (6, 1, 1)))
+    np.testing.assert_array_equal(g.centres[0].numpy(), np.zeros((6, 3)))
+
+
+def test_match_geometry_ignores_the_padding_of_a_wide_frame(walk_window):
+    """The frames cut to a 4:3 band and padded back to a square (what `vo run` feeds a 640×480 camera): the
+    black bands match each other at zero flow, and would pull the rotations to the identity if used."""
+    from models.match_geometry import textured_cells
+    from vo.normalize import normalize_sequence
+
+    S = walk_window.images.shape[1]
+    band = S // 8
+    padded = walk_window.images.copy()
+    padded[:, :band] = 0
+    padded[:, S - band:] = 0
+    x = torch.from_numpy(padded).permute(0, 3, 1, 2).float()[None] / 255
+    flat = ~textured_cells(x)[0, 0].reshape(S // 8, S // 8)
+    assert bool(flat[: band // 8].all()) and bool(flat[-(band // 8):].all())
+    g = _geometry(walk_window, padded)
+    T, _ = normalize_sequence(walk_window.T_world_from_cam)
+    rot = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 6)]
+    assert max(rot) < 0.75, rot
+
+
+def test_a_fresh_geometric_head_returns_the_match_geometry(walk_window):
+    """Zero residual at the start: the pose head's rotations are the robust solve's, exactly."""
+    torch.manual_seed(0)
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    x = torch.from_numpy(walk_window.images).permute(0, 3, 1, 2).float()[None] / 255
+    K = torch.from_numpy(np.broadcast_to(walk_window.K, (6, 3, 3)).copy()).float()[None]
+    with torch.no_grad():
+        out = net(x, K, render_rays=0)
+    R_head = out.T_world_from_cam[0, :, :3, :3].double()
+    torch.testing.assert_close(R_head, out.geometry.R_world_from_cam[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.T_world_from_cam[0, :, :3, 3].double(), out.geometry.centres[0], atol=1e-5,
+                               rtol=0)

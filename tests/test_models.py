@@ -88,7 +88,7 @@ def test_presets_round_trip_through_dicts():
     assert (paper.image_size, paper.grid_size, paper.normalization) == (224, 16, Normalization.OBJECT)
     assert paper.pose.block is PoseBlock.BLOCK1 and paper.pose.tanh and paper.render_head
     small = get_preset("small")
-    assert (small.image_size, small.grid_size, small.normalization) == (128, 8, Normalization.SEQUENCE)
+    assert (small.image_size, small.grid_size, small.normalization) == (256, 8, Normalization.SEQUENCE)
     assert small.render_head and small.loss.render_weight == 0.0 and small.pose.tanh
     # get_preset hands out copies
     small.dit.depth = 99
@@ -159,7 +159,7 @@ def test_small_preset_shapes(B, N):
     assert pred.T_world_from_cam_head.shape == pred.T_world_from_cam_classical.shape == (B, N, 4, 4)
     assert pred.T_world_from_cam_head.dtype == pred.T_world_from_cam_classical.dtype == torch.float64
     # The classical poses are exactly the conversion of the same predicted rays.
-    expect = cameras_from_rays(pred.rays.double(), batch["K"].double(), patch_centres_px(8, 128, 128))
+    expect = cameras_from_rays(pred.rays.double(), batch["K"].double(), patch_centres_px(8, cfg.image_size, cfg.image_size))
     torch.testing.assert_close(pred.T_world_from_cam_classical, expect)
     total = net.parameter_counts()["all"]["total"]
     assert 1e6 <= total <= 5e6
