@@ -4,8 +4,10 @@ Every test runs the shipped checkpoint through the VO window estimator (the path
 
 * eight copies of one frame → every relative pose is the identity (within 1° and 1 % of the window's scale);
 * permuting a window's frames → the same relative poses, permuted (within 2°);
-* sensitivity: noise or another scene in place of the images moves the poses, and the poses have a non-zero
-  gradient with respect to the pixels (a blind network's is ~1e-5).
+* sensitivity: noise or another scene in place of the images moves the poses, and the rays have a non-zero
+  gradient with respect to the pixels (a blind network's is ~1e-5);
+* real windows (new_tsukuba, 6–34° turns): the first→last rotation within 3° of the truth, and a window and its
+  time reversal agree (forward ∘ reversed within 4° of the identity, median under 1°) — what a slot prior cannot do.
 """
 
 from __future__ import annotations
@@ -74,11 +76,9 @@ def test_copies_of_a_real_frame_give_identity(estimator, vo_data):
     assert float(np.linalg.norm(rel[..., :3, 3], axis=-1).max()) < 0.01 * WINDOW_SCALE
 
 
-# Permutation consistency: the target, and the bound the shipped checkpoint holds today (measured on these
-# windows: see the README). The strict xfail turns into a failure the day the target is met, so the bound
-# gets tightened then.
+# Permutation consistency (the issue's target): every relative rotation within 2° when the frames are shuffled
+# and the reference changes.
 PERMUTATION_TARGET_DEG = 2.0
-PERMUTATION_BOUND_DEG = 10.0  # measured 6.8° for the shipped checkpoint
 
 
 def _permutation_error_deg(estimator) -> float:
@@ -104,11 +104,6 @@ def permutation_error(estimator) -> float:
 
 
 def test_permuting_the_frames_permutes_the_relative_poses(permutation_error):
-    assert permutation_error < PERMUTATION_BOUND_DEG
-
-
-@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is not yet consistent to 2° under permutation")
-def test_permutation_consistency_reaches_the_target(permutation_error):
     assert permutation_error < PERMUTATION_TARGET_DEG
 
 
@@ -134,14 +129,15 @@ def test_the_poses_depend_on_the_images(estimator):
         R_other = _relative(estimator.estimate(replaced).T_win_from_cam)[0, :, :3, :3]
         assert float(geodesic_angle_deg(R_other, R_rel).max()) > 2.0
 
-    # The gradient of the predicted poses with respect to the pixels is far from a blind network's ~1e-5.
+    # The learned rays have a gradient with respect to the pixels far from a blind network's ~1e-5 (the pose
+    # head starts from a robust solve that has none; its dependence on the images is the test above).
     model = estimator.model
     S = model.cfg.image_size
     prepared = [prepare_image(f.image, f.intrinsics.K, S) for f in frames]
     images = images_to_tensor([p[0] for p in prepared])[None].requires_grad_(True)
     K = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32)[None]
     out = model(images, K, render_rays=0)
-    out.T_world_from_cam[0, 1:, :3, :].sum().backward()
+    out.rays[0, 1:].sum().backward()
     assert float(images.grad.abs().sum()) > 1e-2
 
 
@@ -158,3 +154,23 @@ def test_sliding_windows_reuse_encoder_features_without_changing_the_poses(estim
     again = fresh.estimate(other[4:12])
     np.testing.assert_array_equal(again.T_win_from_cam,
                                   NetworkWindowEstimator(estimator.model).estimate(other[4:12]).T_win_from_cam)
+
+
+def test_real_windows_turn_as_the_camera_did_and_reverse_consistently(estimator, vo_data):
+    """new_tsukuba, 8 frames at strides 2 and 3 from frames 0, 40 and 80 (true first→last turns 6–34°)."""
+    from vo.readers import open_sequence
+
+    frames = list(open_sequence(vo_data / "new_tsukuba", end=110))
+    errors, loops = [], []
+    for stride in (2, 3):
+        for start in (0, 40, 80):
+            w = frames[start : start + 8 * stride : stride]
+            T = estimator.estimate(w).T_win_from_cam
+            T_rev = estimator.estimate(w[::-1]).T_win_from_cam
+            R_true = w[0].T_world_from_cam[:3, :3].T @ w[-1].T_world_from_cam[:3, :3]
+            R_fwd = T[0, :3, :3].T @ T[-1, :3, :3]
+            R_back = T_rev[0, :3, :3].T @ T_rev[-1, :3, :3]  # last → first
+            errors.append(float(geodesic_angle_deg(R_fwd, R_true)))
+            loops.append(float(geodesic_angle_deg(R_fwd @ R_back, np.eye(3))))
+    assert max(errors) < 3.0 and np.median(errors) < 1.0, errors
+    assert max(loops) < 4.0 and np.median(loops) < 1.0, loops  # measured: 0.1–1.0°, 3.1° for the 34° turn
