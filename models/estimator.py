@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.config import PoseGeometry
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
 from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
 from vo.odometry import WindowEstimate
-from vo.preprocess import PreprocessMode, images_to_tensor, prepare_image
+from vo.preprocess import PreprocessMode, images_to_tensor, prepare_image, prepare_native
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "small.pt"
 
@@ -45,7 +46,12 @@ class NetworkWindowEstimator:
         self.device = torch.device(device)
         self.render_every = render_every
         self.windows = 0
-        self._cache: dict[tuple, tuple[tuple[np.ndarray, np.ndarray], torch.Tensor]] = {}
+        # Per frame (index, timestamp, pixel sample): the square input, its features and, for a head that starts
+        # from the match geometry, the frame at its own aspect and its features.
+        self._cache: dict[tuple, dict] = {}
+        cfg = self.cfg
+        self._native_geometry = (self.pose_source is PoseSource.HEAD and cfg.pose.geometric
+                                 and cfg.pose.geometry is PoseGeometry.MATCHES)
 
     @torch.no_grad()
     def estimate(self, frames: list[Frame]) -> WindowEstimate:
@@ -55,18 +61,36 @@ class NetworkWindowEstimator:
         # includes a sample of the pixels, so another frame under the same index is never taken for it.
         keys = [(f.index, f.timestamp, hash(f.image[::16, ::16].tobytes())) for f in frames]
         self._cache = {k: v for k, v in self._cache.items() if k in set(keys)}
-        prepared = [self._cache[k][0] if k in self._cache else prepare_image(f.image, f.intrinsics.K, S, self.mode)
-                    for k, f in zip(keys, frames, strict=True)]
-        images = images_to_tensor([p[0] for p in prepared])[None].to(self.device)  # (1, N, 3, S, S)
-        K = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32, device=self.device)[None]
-        t1 = time.perf_counter()
         new = [j for j, k in enumerate(keys) if k not in self._cache]
+        for j in new:
+            f = frames[j]
+            entry = {"square": prepare_image(f.image, f.intrinsics.K, S, self.mode)}
+            if self._native_geometry:
+                entry["native"] = prepare_native(f.image, f.intrinsics.K, S * S)
+            self._cache[keys[j]] = entry
+        entries = [self._cache[k] for k in keys]
+        images = images_to_tensor([e["square"][0] for e in entries])[None].to(self.device)  # (1, N, 3, S, S)
+        K = torch.as_tensor(np.stack([e["square"][1] for e in entries]), dtype=torch.float32, device=self.device)[None]
+        t1 = time.perf_counter()
         if new:
             feats = self.model.encode(images[0, new])  # (M, C, h, w)
             for i, j in enumerate(new):
-                self._cache[keys[j]] = (prepared[j], feats[i])
-        features = torch.stack([self._cache[k][1] for k in keys])  # (N, C, h, w)
-        out = self.model(images, K, render_rays=0, features=features)
+                entries[j]["features"] = feats[i]
+        features = torch.stack([e["features"] for e in entries])  # (N, C, h, w)
+        geometry = None
+        if self._native_geometry:
+            sizes = {e["native"][0].shape for e in entries}
+            if len(sizes) == 1:  # one camera: the frames at their own aspect (else the square input)
+                native = images_to_tensor([e["native"][0] for e in entries])[None].to(self.device)
+                missing = [j for j, e in enumerate(entries) if "native_features" not in e]
+                if missing:
+                    nf = self.model.encode(native[0, missing])
+                    for i, j in enumerate(missing):
+                        entries[j]["native_features"] = nf[i]
+                K_native = torch.as_tensor(np.stack([e["native"][1] for e in entries]), device=self.device)[None]
+                geometry = self.model.solve_geometry(native, K_native,
+                                                     torch.stack([e["native_features"] for e in entries]))
+        out = self.model(images, K, render_rays=0, features=features, geometry=geometry)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()
         else:
@@ -79,7 +103,7 @@ class NetworkWindowEstimator:
         if self.render_every and self.model.render_head is not None and self.windows % self.render_every == 0:
             K0 = K[0, -1]
             T_last = torch.as_tensor(T[-1])
-            est.renders["input"] = prepared[-1][0]
+            est.renders["input"] = entries[-1]["square"][0]
             est.renders["current"] = _to_u8(self.model.render(out, K0, T_last, S, S))
             est.renders["novel"] = _to_u8(self.model.render(out, K0, torch.as_tensor(_novel_view(T)), S, S))
             est.timings["render"] = time.perf_counter() - t2

@@ -7,18 +7,21 @@ already computed:
 
 1. cells whose 8×8 pixels are flat (blank walls, the padding of a non-square frame) are dropped: their matches
    are arbitrary, and padding would match padding at zero flow, pulling every rotation towards the identity;
-2. mutual nearest neighbours of the pretrained (not the learned) descriptors, the reference side refined to
-   sub-cell precision by a soft-argmax over the 3×3 cells around the best one, then to sub-pixel precision by
-   Lucas–Kanade seeded with that match (forward-backward checked); a frame whose matches do not move is a copy
-   of the reference (identity);
+2. the reference's cells found in each frame: mutual nearest neighbours of the pretrained (not the learned)
+   descriptors, the frame's side refined to sub-cell precision by a soft-argmax over the 3×3 cells around the
+   best one, then to sub-pixel precision by Lucas–Kanade seeded with that match (forward-backward checked), so
+   every frame observes the same reference points (the cell centres); a frame whose matches do not move is a
+   copy of the reference (identity);
 3. a relative pose by PoseLib's LO-RANSAC on the bearings (each frame's own intrinsics);
 4. the scale of each frame's translation from the triangulated depths of the reference cells it shares with the
    frame of widest baseline (the median ratio), then the sequence normalisation: the farthest centre at 1.
 
-A frame the reference barely sees (few inliers) is solved against the frame that sees it best and its rotation
-composed. Frames whose solve fails (or whose centre has no scale) keep the classical conversion of the predicted
-rays for their rotation (or centre). Everything runs in float64 on the
-CPU without gradient: the head learns what this geometry gets wrong, not the geometry.
+A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
+best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
+composed). Frames whose solve fails (or whose centre has no scale) keep the classical conversion of the predicted
+rays for their rotation (or centre). Everything runs in float64 on the CPU without gradient: the head learns what
+this geometry gets wrong, not the geometry. (A bundle adjustment of the whole window on these points was tried
+and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ STILL_PX = 0.05
 MIN_SHARED_DEPTHS = 5
 # Inliers against the reference under which a frame is solved through a better-seen frame of the window.
 CHAIN_BELOW = 80
+# Frames whose parallax is at least this share of the widest baseline's give the reference points' depths.
+WIDE_BASELINE = 0.5
 RANSAC_ITERATIONS = (100, 2000)
 # Lucas–Kanade refinement of the matches: window (px of the input) and forward-backward tolerance.
 LK_WINDOW = (15, 15)
@@ -64,12 +69,19 @@ class MatchGeometry:
 
 
 def textured_cells(images: torch.Tensor, stride: int = XFEAT_STRIDE) -> torch.Tensor:
-    """``(B, N, 3, S, S)`` in [0, 1] → ``(B, N, C)`` bool: cells whose grey level varies (row-major cells)."""
-    B, N, _, S, _ = images.shape
-    grey = images.mean(dim=2).reshape(B * N, 1, S, S).float()
+    """``(B, N, 3, H, W)`` in [0, 1] → ``(B, N, C)`` bool: cells whose grey level varies (row-major cells)."""
+    B, N, _, H, W = images.shape
+    grey = images.mean(dim=2).reshape(B * N, 1, H, W).float()
     mean = F.avg_pool2d(grey, stride)
     var = F.avg_pool2d(grey * grey, stride) - mean * mean
     return (var.clamp_min(0).sqrt() > FLAT_CELL_STD).reshape(B, N, -1)
+
+
+def cell_centres(rows: int, cols: int, stride: int = XFEAT_STRIDE) -> np.ndarray:
+    """``(rows·cols, 2)`` pixel centres (u, v) of a grid of ``stride``-pixel cells, row-major."""
+    v, u = np.meshgrid(np.arange(rows) * stride + (stride - 1) / 2.0, np.arange(cols) * stride + (stride - 1) / 2.0,
+                       indexing="ij")
+    return np.stack([u.reshape(-1), v.reshape(-1)], axis=-1)
 
 
 def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -77,100 +89,110 @@ def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=-1)
 
 
-def mutual_matches(desc_i: torch.Tensor, desc_0: torch.Tensor, valid_i: torch.Tensor, valid_0: torch.Tensor,
+def mutual_matches(desc_a: torch.Tensor, desc_b: torch.Tensor, valid_a: torch.Tensor, valid_b: torch.Tensor,
                    cells: tuple[int, int], cell_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of unit descriptors ``(C, D)`` of a frame and the reference.
+    """Mutual nearest neighbours of unit descriptors ``(C, D)`` of frames a and b.
 
-    Returns ``(uv_i (M, 2), uv_0 (M, 2), ref_cell (M,))``: the frame's cell centres, their sub-cell reference
-    positions and the index of the reference cell each one matched.
+    Returns ``(cell_a (M,), uv_a (M, 2), uv_b (M, 2))``: the matched cells of a, their centres, and their
+    positions in b to sub-cell precision (a soft-argmax over the 3×3 cells of b around the best one).
     """
     Hc, Wc = cells
-    sim = desc_i @ desc_0.T  # (C, C)
-    sim = sim.masked_fill(~valid_i[:, None] | ~valid_0[None, :], -2.0)
-    best = sim.argmax(dim=1)
-    back = sim.argmax(dim=0)
-    q = torch.nonzero((back[best] == torch.arange(len(best))) & valid_i & valid_0[best]).squeeze(1)
-    p = best[q]
-    # Sub-cell reference position: soft-argmax over the 3×3 reference cells around the best one.
-    r, c = p // Wc, p % Wc
+    sim = desc_b @ desc_a.T  # (C_b, C_a)
+    sim = sim.masked_fill(~valid_b[:, None] | ~valid_a[None, :], -2.0)
+    best = sim.argmax(dim=0)  # (C_a,) best cell of b for each cell of a
+    back = sim.argmax(dim=1)
+    a = torch.nonzero((back[best] == torch.arange(len(best))) & valid_a & valid_b[best]).squeeze(1)
+    q = best[a]
+    r, c = q // Wc, q % Wc
     off = torch.arange(-1, 2)
     rows = (r[:, None, None] + off[:, None]).expand(-1, 3, 3)
     cols = (c[:, None, None] + off[None, :]).expand(-1, 3, 3)
-    inside = ((rows >= 0) & (rows < Hc) & (cols >= 0) & (cols < Wc)).reshape(len(q), 9)
-    idx = (rows.clamp(0, Hc - 1) * Wc + cols.clamp(0, Wc - 1)).reshape(len(q), 9)
-    s = sim[q[:, None], idx].masked_fill(~inside, -torch.inf)
+    inside = ((rows >= 0) & (rows < Hc) & (cols >= 0) & (cols < Wc)).reshape(len(a), 9)
+    idx = (rows.clamp(0, Hc - 1) * Wc + cols.clamp(0, Wc - 1)).reshape(len(a), 9)
+    s = sim[idx, a[:, None]].masked_fill(~inside, -torch.inf)
     w = torch.softmax(s.double() / REFINE_TEMPERATURE, dim=1).numpy()
-    uv0 = (w[..., None] * cell_uv[idx.numpy()]).sum(axis=1)
-    return cell_uv[q.numpy()], uv0, p.numpy()
+    uv_b = (w[..., None] * cell_uv[idx.numpy()]).sum(axis=1)
+    return a.numpy(), cell_uv[a.numpy()], uv_b
 
 
-def refine_subpixel(grey_i: np.ndarray, grey_0: np.ndarray, uv_i: np.ndarray, uv_0: np.ndarray
+def refine_subpixel(grey_a: np.ndarray, grey_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Lucas–Kanade refinement of the reference positions of matched cell centres (the match seeds the search).
+    """Lucas–Kanade refinement of the positions ``uv_b`` in b of the points ``uv_a`` of a (the match seeds it).
 
-    ``grey_*`` (S, S) uint8; returns the refined ``uv_0`` and the mask of matches that converged and came back
-    to their cell (forward-backward error under :data:`LK_FB_PX`)."""
-    if len(uv_i) == 0:
-        return uv_0, np.zeros(0, bool)
-    p_i = uv_i.astype(np.float32).reshape(-1, 1, 2)
-    p_0 = uv_0.astype(np.float32).reshape(-1, 1, 2)
+    ``grey_*`` (H, W) uint8; returns the refined ``uv_b`` and the mask of points that converged, came back to
+    where they started (forward-backward error under :data:`LK_FB_PX`) and stayed within a cell of the seed."""
+    if len(uv_a) == 0:
+        return uv_b, np.zeros(0, bool)
+    p_a = uv_a.astype(np.float32).reshape(-1, 1, 2)
+    p_b = uv_b.astype(np.float32).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-    fwd, st, _ = cv2.calcOpticalFlowPyrLK(grey_i, grey_0, p_i, p_0.copy(), winSize=LK_WINDOW, maxLevel=1,
+    fwd, st, _ = cv2.calcOpticalFlowPyrLK(grey_a, grey_b, p_a, p_b.copy(), winSize=LK_WINDOW, maxLevel=1,
                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(grey_0, grey_i, fwd, p_i.copy(), winSize=LK_WINDOW, maxLevel=1,
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(grey_b, grey_a, fwd, p_a.copy(), winSize=LK_WINDOW, maxLevel=1,
                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    fb = np.linalg.norm((back - p_i).reshape(-1, 2), axis=1)
-    drift = np.linalg.norm((fwd - p_0).reshape(-1, 2), axis=1)  # LK may not wander off the descriptor's match
+    fb = np.linalg.norm((back - p_a).reshape(-1, 2), axis=1)
+    drift = np.linalg.norm((fwd - p_b).reshape(-1, 2), axis=1)
     ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < LK_FB_PX) & (drift < XFEAT_STRIDE)
     return fwd.reshape(-1, 2).astype(np.float64), ok
 
 
-def _solve_frame(uv_i: np.ndarray, uv_0: np.ndarray, K_i: np.ndarray, K_0: np.ndarray, ref_cells: np.ndarray):
-    """One frame against the reference: ``(R_ref_from_i, unit centre, {ref cell: depth}, parallax px, inliers)``
-    or None."""
+@dataclass
+class _PairFit:
+    """Frame i against frame j: ``x_j = R x_i + t`` with ``|t| = 1``; the points are frame j's cells."""
+
+    R: np.ndarray  # (3, 3) R_j_from_i
+    t: np.ndarray  # (3,) frame i's centre in frame j, unit (zero for a still frame)
+    depths: dict[int, float]  # cell of j → its depth in frame j (unit baseline), triangulated inliers
+    uv: dict[int, np.ndarray]  # cell of j → where frame i sees it (px), inliers
+    parallax: float  # median rotation-compensated flow, px
+    inliers: int
+
+
+def _solve_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, cells_j: np.ndarray
+                ) -> _PairFit | None:
+    """Relative pose of frame i against frame j from the points ``uv_j`` of j seen at ``uv_i`` in i."""
     from vo.frontend.geometry import relative_pose, triangulate
 
     if len(uv_i) < MIN_INLIERS:
         return None
-    if np.median(np.linalg.norm(uv_0 - uv_i, axis=1)) < STILL_PX:  # nothing moved: the essential matrix is void
-        return np.eye(3), np.zeros(3), {}, 0.0, len(uv_i)
-    x_i, x_0 = _bearings(uv_i, K_i), _bearings(uv_0, K_0)
-    f = float(K_0[0, 0])
+    if np.median(np.linalg.norm(uv_j - uv_i, axis=1)) < STILL_PX:  # nothing moved: the essential matrix is void
+        return _PairFit(np.eye(3), np.zeros(3), {}, dict(zip(cells_j.tolist(), uv_i, strict=True)), 0.0, len(uv_i))
+    x_i, x_j = _bearings(uv_i, K_i), _bearings(uv_j, K_j)
+    f = float(K_j[0, 0])
     # Bearings in a unit-focal camera: the threshold is the pixel threshold over the focal length.
-    fit = relative_pose(x_i, x_0, np.eye(3), (2, 2), threshold_px=INLIER_PX / f,
+    fit = relative_pose(x_i, x_j, np.eye(3), (2, 2), threshold_px=INLIER_PX / f,
                         min_iterations=RANSAC_ITERATIONS[0], max_iterations=RANSAC_ITERATIONS[1])
     if fit is None or int(fit.inliers.sum()) < MIN_INLIERS:
         return None
-    T = fit.T_b_from_a  # T_ref_from_i: x_ref = R x_i + t, |t| = 1
+    T = fit.T_b_from_a  # T_j_from_i
     R, t = T[:3, :3], T[:3, 3]
     inl = fit.inliers
     # Rotation-compensated flow: how much of the motion is translation (parallax), in pixels.
     h = np.concatenate([x_i[inl], np.ones((int(inl.sum()), 1))], axis=1) @ R.T
-    parallax = float(np.median(np.linalg.norm(h[:, :2] / h[:, 2:] - x_0[inl], axis=1)) * f)
-    # Reference-frame depths of the inlier cells (triangulated with frame i as "a": points come in frame i).
-    X_i, ok = triangulate(np.eye(3), T, x_i[inl], x_0[inl], min_angle_deg=0.0)
-    X_0 = X_i @ R.T + t
-    ok &= X_0[:, 2] > 0
-    depths = dict(zip(ref_cells[inl][ok].tolist(), X_0[ok, 2].tolist(), strict=True))
-    return R, t, depths, parallax, int(inl.sum())
+    parallax = float(np.median(np.linalg.norm(h[:, :2] / h[:, 2:] - x_j[inl], axis=1)) * f)
+    X_i, ok = triangulate(np.eye(3), T, x_i[inl], x_j[inl], min_angle_deg=0.0)  # points in frame i
+    X_j = X_i @ R.T + t
+    ok &= X_j[:, 2] > 0
+    cells = cells_j[inl]
+    return _PairFit(R, t, dict(zip(cells[ok].tolist(), X_j[ok, 2].tolist(), strict=True)),
+                    dict(zip(cells.tolist(), uv_i[inl], strict=True)), parallax, int(inl.sum()))
 
 
 @torch.no_grad()
 def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor) -> MatchGeometry:
     """The robust geometry of B windows (see the module docstring).
 
-    ``descriptors`` (B, N, D, Hc, Wc) pretrained descriptor maps, ``images`` (B, N, 3, S, S) in [0, 1],
-    ``K`` (B, N, 3, 3) in pixels of the input.
+    ``descriptors`` (B, N, D, H/8, W/8) pretrained descriptor maps, ``images`` (B, N, 3, H, W) in [0, 1] (any
+    aspect: the estimator gives the frames their own), ``K`` (B, N, 3, 3) in pixels of those images.
     """
-    from models.matching import cell_centres_px
-
     B, N, D, Hc, Wc = descriptors.shape
-    if Hc != Wc:
-        raise ValueError(f"descriptor maps must be square, got {Hc}×{Wc}")
+    H, W = images.shape[-2:]
+    if (Hc, Wc) != (H // XFEAT_STRIDE, W // XFEAT_STRIDE):
+        raise ValueError(f"descriptor maps {Hc}×{Wc} do not match {H}×{W} images at 1/{XFEAT_STRIDE}")
     desc = F.normalize(descriptors.detach().float().cpu().flatten(3).transpose(2, 3), dim=-1)  # (B, N, C, D)
     valid = textured_cells(images.detach().cpu()).to(torch.bool)
     grey = (images.detach().float().cpu().mean(dim=2) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
-    cell_uv = cell_centres_px(Hc).numpy()
+    cell_uv = cell_centres(Hc, Wc)
     Ks = K.detach().double().cpu().numpy()
     R_out = np.tile(np.eye(3), (B, N, 1, 1))
     c_out = np.zeros((B, N, 3))
@@ -180,51 +202,103 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     inliers = np.zeros((B, N), np.int64)
     for b in range(B):
 
-        def pair(i: int, j: int, matches=None):
-            """Frame i against frame j (the reference: j = 0)."""
-            uv_i, uv_j, cells_j = matches or mutual_matches(desc[b, i], desc[b, j], valid[b, i], valid[b, j],
-                                                            (Hc, Wc), cell_uv)
-            uv_j, ok = refine_subpixel(grey[b, i], grey[b, j], uv_i, uv_j)
-            return _solve_frame(uv_i[ok], uv_j[ok], Ks[b, i], Ks[b, j], cells_j[ok])
+        def matches(j: int, i: int):
+            return mutual_matches(desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv)
+
+        def pair(i: int, j: int, m=None) -> _PairFit | None:
+            """Frame i against frame j: frame j's cells found in frame i, refined, then the relative pose."""
+            cells_j, uv_j, uv_i = m or matches(j, i)
+            uv_i, ok = refine_subpixel(grey[b, j], grey[b, i], uv_j, uv_i)
+            return _solve_pair(uv_i[ok], uv_j[ok], Ks[b, i], Ks[b, j], cells_j[ok])
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
-        # A frame the reference barely sees (a far view) goes through the solved frame that sees it best; its
-        # rotation is composed, its centre left to the rays (its scale would need a second depth chain).
-        strong = [j for j, ft in fits.items() if ft[4] >= CHAIN_BELOW]
-        chained = {}
+        # Scales: each moving frame's depths of the reference cells against those of the widest baseline.
+        # Weak direct fits (a far view, few inliers) are no anchor: they are located through a better-seen frame.
+        moving = {i: ft for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= CHAIN_BELOW}
+        anchor = max(moving, key=lambda i: moving[i].parallax) if moving else None
+        scale: dict[int, float] = {}
+        for i, ft in moving.items():
+            ratios = [fits[anchor].depths[p] / z for p, z in ft.depths.items() if p in fits[anchor].depths and z > 0]
+            if i == anchor or len(ratios) >= MIN_SHARED_DEPTHS:
+                scale[i] = 1.0 if i == anchor else float(np.median(ratios))
+        for i, ft in fits.items():
+            R_out[b, i], solved[b, i], inliers[b, i] = ft.R, True, ft.inliers
+            scaled[b, i] = i in scale or ft.parallax < MIN_PARALLAX_PX  # no parallax: it stays at the reference
+            c_out[b, i] = ft.t * scale.get(i, 0.0)
+        # The reference cells in 3-D (window units): the median depth over the frames of wide enough baseline.
+        z_all: dict[int, list[float]] = {}
+        for i, sc in scale.items():
+            if fits[i].parallax >= WIDE_BASELINE * fits[anchor].parallax:
+                for p, z in fits[i].depths.items():
+                    z_all.setdefault(p, []).append(z * sc)
+        cells_3d = np.array(sorted(z_all), dtype=np.int64)
+        X_ref = np.zeros((0, 3))
+        if len(cells_3d):
+            x0 = _bearings(cell_uv[cells_3d], Ks[b, 0])
+            X_ref = np.concatenate([x0, np.ones((len(x0), 1))], axis=1) * np.array(
+                [np.median(z_all[p]) for p in cells_3d])[:, None]
+        # A frame the reference barely sees (a far view) is located from the frame that sees it best: the 3-D
+        # reference points that frame sees, tracked into it (PnP), or, with no points, its composed rotation.
+        strong = [j for j, ft in fits.items() if ft.inliers >= CHAIN_BELOW]
         for i in range(1, N):
-            direct = fits[i][4] if i in fits else 0
+            direct = fits[i].inliers if i in fits else 0
             if direct >= CHAIN_BELOW or not strong:
                 continue
-            candidates = {j: mutual_matches(desc[b, i], desc[b, j], valid[b, i], valid[b, j], (Hc, Wc), cell_uv)
-                          for j in strong if j != i}
+            candidates = {j: matches(j, i) for j in strong if j != i}
             if not candidates:
                 continue
             j = max(candidates, key=lambda j: len(candidates[j][0]))
-            fit = pair(i, j, candidates[j])
-            if fit is not None and fit[4] > direct:
-                chained[i] = (fits[j][0] @ fit[0], fit[4])  # R_ref_from_i = R_ref_from_j · R_j_from_i
-        for i in chained:
-            fits.pop(i, None)
-        moving = {i: ft for i, ft in fits.items() if ft[3] >= MIN_PARALLAX_PX}
-        anchor = max(moving, key=lambda i: moving[i][3]) if moving else None
-        for i, (R, t, depths, parallax, n_inl) in fits.items():
-            R_out[b, i], solved[b, i], scaled[b, i], inliers[b, i] = R, True, True, n_inl
-            if anchor is None or i not in moving:
-                continue  # no observable translation: the centre stays at the reference's
-            if i == anchor:
-                c_out[b, i] = t
+            located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], grey[b], Ks[b], Wc)
+            if located is not None:
+                R_out[b, i], c_out[b, i], seen_px = located
+                inliers[b, i] = len(seen_px)
+                solved[b, i] = scaled[b, i] = True
                 continue
-            ref_depths = moving[anchor][2]
-            ratios = [ref_depths[p] / z for p, z in depths.items() if p in ref_depths and z > 0]
-            if len(ratios) >= MIN_SHARED_DEPTHS:
-                c_out[b, i] = t * float(np.median(ratios))
-            else:
-                scaled[b, i] = False  # rotation known, scale not: the rays' conversion gives the centre
-        for i, (R, n_inl) in chained.items():
-            R_out[b, i], solved[b, i], scaled[b, i], inliers[b, i] = R, True, False, n_inl
+            fit = pair(i, j, candidates[j])
+            if fit is not None and fit.inliers > direct:
+                R_out[b, i] = R_out[b, j] @ fit.R  # R_ref_from_i = R_ref_from_j · R_j_from_i
+                solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
     return MatchGeometry(torch.from_numpy(R_out), torch.from_numpy(c_out), torch.from_numpy(solved),
                          torch.from_numpy(scaled), torch.from_numpy(inliers))
+
+
+def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref: np.ndarray, m_ji, grey, Ks,
+                    Wc: int):
+    """Frame i's ``(R_ref_from_i, centre, {reference cell: pixel})`` by PnP on the 3-D reference cells that frame
+    j sees, tracked from j into i (Lucas–Kanade seeded by the j → i descriptor matches), or None."""
+    seen = [k for k, p in enumerate(cells_3d.tolist()) if p in fit_j.uv]
+    if len(seen) < MIN_INLIERS:
+        return None
+    uv_j = np.array([fit_j.uv[int(cells_3d[k])] for k in seen])
+    cells_j, centres_j, uv_i_cells = m_ji
+    flow = dict(zip(cells_j.tolist(), uv_i_cells - centres_j, strict=True))  # j-cell → displacement into i
+    cell_of = (np.floor(uv_j[:, 1] / XFEAT_STRIDE) * Wc + np.floor(uv_j[:, 0] / XFEAT_STRIDE)).astype(int)
+    median_flow = np.median(uv_i_cells - centres_j, axis=0) if len(cells_j) else np.zeros(2)
+    seed = uv_j + np.array([flow.get(int(c), median_flow) for c in cell_of])
+    uv_i, ok = refine_subpixel(grey[j], grey[i], uv_j, seed)
+    H, W = grey[i].shape
+    located = _pnp(uv_i[ok], X_ref[seen][ok], Ks[i], (W, H))
+    if located is None:
+        return None
+    cells = cells_3d[seen][ok][located[3]]
+    return located[0], located[1], dict(zip(cells.tolist(), uv_i[ok][located[3]], strict=True))
+
+
+def _pnp(uv: np.ndarray, X_ref: np.ndarray, K: np.ndarray, size: tuple[int, int]):
+    """``(R_ref_from_cam, centre, inlier count, inlier mask)`` of a camera seeing reference points ``X_ref``
+    (M, 3) at ``uv`` (M, 2) px (PoseLib LO-RANSAC + refinement), or None."""
+    from vo.frontend.geometry import absolute_pose
+
+    if len(uv) < MIN_INLIERS:
+        return None
+    fit = absolute_pose(uv, X_ref, K, size, threshold_px=2 * INLIER_PX,
+                        min_iterations=RANSAC_ITERATIONS[0], max_iterations=RANSAC_ITERATIONS[1])
+    if fit is None or int(fit.inliers.sum()) < MIN_INLIERS:
+        return None
+    T = fit.T_b_from_a  # T_cam_from_ref
+    R = T[:3, :3].T
+    return R, -R @ T[:3, 3], int(fit.inliers.sum()), fit.inliers
+

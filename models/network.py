@@ -124,7 +124,7 @@ class CameraRayTokenNet(nn.Module):
             return self.encoder(images)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, render_rays: int | None = None,
-                features: torch.Tensor | None = None) -> RayTokenOutput:
+                features: torch.Tensor | None = None, geometry: MatchGeometry | None = None) -> RayTokenOutput:
         """Predict rays and poses of B windows.
 
         Args:
@@ -134,6 +134,8 @@ class CameraRayTokenNet(nn.Module):
                 training mode when the render loss is on, else 0.
             features: ``(B·N, C, h, w)`` = :meth:`encode` of the images, when the caller has them already (a
                 sliding window shares frames with the previous one).
+            geometry: the pose head's start (``pose.geometry = matches``) when the caller solved it already
+                (:meth:`solve_geometry` on the frames at their own aspect); None: solved on ``images``.
         """
         self.check_inputs(images, K)
         cfg = self.cfg
@@ -155,8 +157,8 @@ class CameraRayTokenNet(nn.Module):
         if self.pose_head is not None:
             K_f = K.to(d)
             patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame
-            geometry = None
-            if cfg.pose.geometric and cfg.pose.geometry is PoseGeometry.MATCHES and images.device.type != "meta":
+            if (geometry is None and cfg.pose.geometric and cfg.pose.geometry is PoseGeometry.MATCHES
+                    and images.device.type != "meta"):
                 geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
             out.geometry = geometry
             quat, t = self.pose_head(fd, d, fm, m, patch_rays, geometry)
@@ -176,6 +178,14 @@ class CameraRayTokenNet(nn.Module):
         return out
 
     # ------------------------------------------------------------------------------------------ poses
+
+    def solve_geometry(self, images: torch.Tensor, K: torch.Tensor,
+                       features: torch.Tensor | None = None) -> MatchGeometry:
+        """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
+        with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them."""
+        B, N = images.shape[:2]
+        feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
+        return match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
 
     def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:
         """``T_world_from_cam`` ``(B, N, 4, 4)`` float64 from the predicted rays by the classical conversion

@@ -19,6 +19,7 @@ from models.config import (
     Normalization,
     PoolingMode,
     PoseBlock,
+    PoseGeometry,
     PoseHeadConfig,
     RenderHeadConfig,
     get_preset,
@@ -674,6 +675,7 @@ def test_a_geometric_pose_head_starts_at_the_classical_conversion_and_trains():
     torch.manual_seed(0)
     cfg = get_preset("small")
     assert cfg.pose.geometric
+    cfg.pose.geometry = PoseGeometry.RAYS  # the match geometry's start: tests/test_matching.py
     net = CameraRayTokenNet(cfg).eval()
     batch = random_window(np.random.default_rng(5), 2, 5, cfg.image_size, cfg.grid_size)
     pred = net.predict(batch["images"], batch["K"])
