@@ -73,6 +73,21 @@ def prepare_image(
     return np.ascontiguousarray(square), K_sq
 
 
+def prepare_native(image: np.ndarray, K: np.ndarray, pixels: int, multiple: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` (H, W, 3) uint8 resized at its own aspect to about ``pixels`` pixels, each side a multiple of
+    ``multiple``; returns it and its ``K`` (3, 3). Nothing is cropped or padded (the network's matching sees
+    the whole frame, where the square input pads a wide one)."""
+    height, width = image.shape[:2]
+    scale = np.sqrt(pixels / (width * height))
+    w = max(multiple, int(round(width * scale / multiple)) * multiple)
+    h = max(multiple, int(round(height * scale / multiple)) * multiple)
+    interpolation = cv2.INTER_AREA if w < width else cv2.INTER_LINEAR
+    out = cv2.resize(image, (w, h), interpolation=interpolation)
+    sx, sy = w / width, h / height
+    A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return np.ascontiguousarray(out), A @ np.asarray(K, dtype=np.float64)
+
+
 def images_to_tensor(images: Sequence[np.ndarray]) -> torch.Tensor:
     """Prepared images, each (S, S, 3) uint8 → one float32 tensor (N, 3, S, S) with values in [0, 1]."""
     if len(images) == 0:
