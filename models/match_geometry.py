@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from models.config import XFEAT_STRIDE
+from models.matching import cell_centres_px
 
 # Grey-level standard deviation (images in [0, 1]) below which a cell counts as flat.
 FLAT_CELL_STD = 0.02
@@ -75,13 +76,6 @@ def textured_cells(images: torch.Tensor, stride: int = XFEAT_STRIDE) -> torch.Te
     mean = F.avg_pool2d(grey, stride)
     var = F.avg_pool2d(grey * grey, stride) - mean * mean
     return (var.clamp_min(0).sqrt() > FLAT_CELL_STD).reshape(B, N, -1)
-
-
-def cell_centres(rows: int, cols: int, stride: int = XFEAT_STRIDE) -> np.ndarray:
-    """``(rows·cols, 2)`` pixel centres (u, v) of a grid of ``stride``-pixel cells, row-major."""
-    v, u = np.meshgrid(np.arange(rows) * stride + (stride - 1) / 2.0, np.arange(cols) * stride + (stride - 1) / 2.0,
-                       indexing="ij")
-    return np.stack([u.reshape(-1), v.reshape(-1)], axis=-1)
 
 
 def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -192,7 +186,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     desc = F.normalize(descriptors.detach().float().cpu().flatten(3).transpose(2, 3), dim=-1)  # (B, N, C, D)
     valid = textured_cells(images.detach().cpu()).to(torch.bool)
     grey = (images.detach().float().cpu().mean(dim=2) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
-    cell_uv = cell_centres(Hc, Wc)
+    cell_uv = cell_centres_px(Hc, XFEAT_STRIDE, Wc).numpy()
     Ks = K.detach().double().cpu().numpy()
     R_out = np.tile(np.eye(3), (B, N, 1, 1))
     c_out = np.zeros((B, N, 3))
@@ -202,10 +196,10 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     inliers = np.zeros((B, N), np.int64)
     for b in range(B):
 
-        def matches(j: int, i: int):
+        def matches(j: int, i: int, b: int = b):
             return mutual_matches(desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv)
 
-        def pair(i: int, j: int, m=None) -> _PairFit | None:
+        def pair(i: int, j: int, m=None, b: int = b) -> _PairFit | None:
             """Frame i against frame j: frame j's cells found in frame i, refined, then the relative pose."""
             cells_j, uv_j, uv_i = m or matches(j, i)
             uv_i, ok = refine_subpixel(grey[b, j], grey[b, i], uv_j, uv_i)

@@ -40,13 +40,15 @@ class MatchEvidence:
     confidence: torch.Tensor  # (B, N, C) softmax mass of the best reference cell
 
 
-def cell_centres_px(cells: int, stride: int = XFEAT_STRIDE) -> torch.Tensor:
-    """``(cells², 2)`` pixel centres (u, v) of a ``cells``×``cells`` grid of ``stride``-pixel cells, row-major.
+def cell_centres_px(cells: int, stride: int = XFEAT_STRIDE, cols: int | None = None) -> torch.Tensor:
+    """``(cells·cols, 2)`` pixel centres (u, v) of a ``cells``×``cols`` grid (``cols`` default: square) of
+    ``stride``-pixel cells, row-major.
 
     Pixel centres sit at integers, so the cell spanning edges [s·c, s·c + s] has its centre at s·c + (s − 1)/2.
     """
-    c = torch.arange(cells, dtype=torch.float64) * stride + (stride - 1) / 2.0
-    v, u = torch.meshgrid(c, c, indexing="ij")
+    r = torch.arange(cells, dtype=torch.float64) * stride + (stride - 1) / 2.0
+    c = torch.arange(cells if cols is None else cols, dtype=torch.float64) * stride + (stride - 1) / 2.0
+    v, u = torch.meshgrid(r, c, indexing="ij")
     return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
 
 

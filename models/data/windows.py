@@ -252,7 +252,7 @@ def reference_matches(depth: np.ndarray, K: np.ndarray, T_world_from_cam: np.nda
     """
     from models.matching import cell_centres_px
 
-    F_, S = depth.shape[0], depth.shape[1]
+    S = depth.shape[1]
     uv = cell_centres_px(S // stride, stride).numpy()  # (C, 2)
     # Bilinear depth at the cell centres (they lie between pixels); any invalid neighbour invalidates.
     u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
