@@ -41,7 +41,8 @@ def test_quick_bench_writes_every_section(tmp_path, monkeypatch, capsys):
     assert vo["colmap"][3].endswith("/24") or vo["colmap"][1].startswith("fails (")
 
     net = {int(r[0]): r for r in table(text, "## Network")}
-    assert 3.0 < float(net[8][2]) < 4.5  # GFLOP per window of 8 (model-info: 3.7)
+    # GFLOP per window of 8: model-info's 8.3 plus the match geometry's descriptor similarities on real images.
+    assert 8.0 < float(net[8][2]) < 10.0
     assert 0 < float(net[8][4]) <= 100  # % of the measured matmul peak
 
     graph = {int(r[0]): float(r[1]) for r in table(text, "## Pose graph")}
