@@ -34,6 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from models.config import PoseGeometry
 from models.data.windows import BBOX_EVAL_JITTER, CropMode, crop_square, square_window
 from vo.errors import CheckpointError, OutputError
 from vo.geometry import check_pose, nearest_rotation, orthonormalised_pose, se3_from_Rt, umeyama_alignment
@@ -58,6 +59,8 @@ __all__ = [
     "evaluate_checkpoint",
     "orderings",
     "prepare_frames",
+    "prepare_native_frames",
+    "predictor_batch",
 ]
 
 METHOD_OURS = "ours"
@@ -96,11 +99,14 @@ class Predictor(Protocol):
 
     ``batch`` holds ``images`` (B, N, 3, S, S) float32 in [0, 1] at :attr:`image_size`, ``K`` (B, N, 3, 3) of
     those images, and ``T_world_from_cam`` (B, N, 4, 4) float64, the ground truth: only oracles (tests) may
-    read it.
+    read it. A predictor whose :attr:`native_pixels` is set (> 0) also gets ``native_images`` (B, N, 3, h, w)
+    and ``native_K``: the full frames at their own aspect, about that many pixels (:func:`prepare_native_frames`),
+    when the frames share one size and the evaluation uses full images.
     """
 
     methods: tuple[str, ...]
     image_size: int
+    native_pixels: int = 0
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]: ...
 
@@ -195,6 +201,11 @@ class ModelPredictor:
         self.model = model.eval().to(device)
         self.device = torch.device(device)
         self.image_size = int(model.cfg.image_size)
+        # A head that starts from the match geometry solves it on the frames at their own aspect, as `vo run`
+        # does (padding a wide frame to the square leaves the matching a band of it).
+        pose = model.cfg.pose
+        uses_matches = model.pose_head is not None and pose.geometric and pose.geometry is PoseGeometry.MATCHES
+        self.native_pixels = self.image_size ** 2 if uses_matches else 0
         self.grid_size = int(model.cfg.grid_size)
         default = {METHOD_OURS: METHOD_OURS, METHOD_CLASSICAL: METHOD_CLASSICAL}
         self.names = default if names is None else names
@@ -209,7 +220,11 @@ class ModelPredictor:
         images = batch["images"].to(self.device)
         K = batch["K"].to(self.device)
         t0 = time.perf_counter()
-        out = self.model(images, K, render_rays=0)
+        geometry = None
+        if "native_images" in batch:
+            geometry = self.model.solve_geometry(batch["native_images"].to(self.device),
+                                                 batch["native_K"].to(self.device))
+        out = self.model(images, K, render_rays=0, geometry=geometry)
         preds: dict[str, np.ndarray] = {}
         if METHOD_OURS in self.names:
             preds[self.names[METHOD_OURS]] = orthonormalised_pose(out.T_world_from_cam.double().cpu().numpy())
@@ -249,6 +264,40 @@ def prepare_frames(window, size: int, crop: CropMode) -> tuple[np.ndarray, np.nd
         images[i] = img.transpose(2, 0, 1).astype(np.float32) / 255.0
         Ks[i] = K
     return images, Ks
+
+
+def prepare_native_frames(window, pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The window's full frames at their own aspect, about ``pixels`` pixels each
+    (:func:`vo.preprocess.prepare_native`): ``(images (F, 3, h, w) float32, K (F, 3, 3))``, or None when the
+    frames do not share one size."""
+    from vo.preprocess import prepare_native
+
+    if len({im.shape for im in window.images}) != 1:
+        return None
+    frames = [prepare_native(image, window.K[i], pixels) for i, image in enumerate(window.images)]
+    images = np.stack([im.transpose(2, 0, 1) for im, _ in frames]).astype(np.float32) / 255.0
+    return images, np.stack([K for _, K in frames])
+
+
+def predictor_batch(p: Predictor, window, rows: np.ndarray, T_gt: np.ndarray, crop: CropMode,
+                    prepared: dict) -> dict[str, torch.Tensor]:
+    """Predictor ``p``'s batch of the sets ``rows`` (B, N) of ``window``'s frames (see :class:`Predictor`);
+    ``prepared`` caches each input size's frames across predictors and N."""
+    if p.image_size not in prepared:
+        prepared[p.image_size] = prepare_frames(window, p.image_size, crop)
+    images, Ks = prepared[p.image_size]
+    batch = {"images": torch.from_numpy(images[rows]), "K": torch.from_numpy(Ks[rows].astype(np.float32)),
+             "T_world_from_cam": torch.from_numpy(T_gt)}
+    pixels = getattr(p, "native_pixels", 0)
+    if pixels and CropMode(crop) is CropMode.PAD:
+        key = ("native", pixels)
+        if key not in prepared:
+            prepared[key] = prepare_native_frames(window, pixels)
+        if prepared[key] is not None:
+            native, K_native = prepared[key]
+            batch["native_images"] = torch.from_numpy(native[rows])
+            batch["native_K"] = torch.from_numpy(K_native[rows].astype(np.float32))
+    return batch
 
 
 # --------------------------------------------------------------------------------------------- accumulation
@@ -375,10 +424,7 @@ def evaluate(scenes: Sequence, predictors: Sequence[Predictor], options: EvalOpt
         needed = np.unique(np.concatenate([o[: min(n_max, M)] for o in orders]))
         window = scene.window(needed)
         pos = {int(i): j for j, i in enumerate(needed)}
-        prepared = {}
-        for p in predictors:
-            if p.image_size not in prepared:
-                prepared[p.image_size] = prepare_frames(window, p.image_size, options.crop)
+        prepared: dict = {}
         for n in options.num_frames:
             if n > M:
                 log.debug("%s has %d frames: skipping N = %d", scene.name, M, n)
@@ -387,11 +433,7 @@ def evaluate(scenes: Sequence, predictors: Sequence[Predictor], options: EvalOpt
             T_gt = window.T_world_from_cam[rows]  # (B, N, 4, 4)
             preds: dict[str, np.ndarray] = {}
             for p in predictors:
-                images, Ks = prepared[p.image_size]
-                batch = {"images": torch.from_numpy(images[rows]),
-                         "K": torch.from_numpy(Ks[rows].astype(np.float32)),
-                         "T_world_from_cam": torch.from_numpy(T_gt)}
-                preds.update(p(batch))
+                preds.update(p(predictor_batch(p, window, rows, T_gt, options.crop, prepared)))
             windows += len(rows)
             num_sets[scene.category][n] += len(rows)
             for m in methods:

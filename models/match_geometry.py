@@ -52,6 +52,14 @@ MIN_SHARED_DEPTHS = 5
 CHAIN_BELOW = 80
 # Frames whose parallax is at least this share of the widest baseline's give the reference points' depths.
 WIDE_BASELINE = 0.5
+# Least ray angle of a point triangulated between two registered frames (the far-side registration).
+MIN_TRIANGULATION_DEG = 1.0
+# Inliers a direct fit needs to seed that registration when no frame is well seen.
+SEED_INLIERS = 30
+# Inliers with which a weak frame's best solve is trusted without a second one agreeing.
+TRUST_INLIERS = 40
+# Angle within which a weak rotation and one composed through a registered frame agree.
+CONFIRM_DEG = 3.0
 RANSAC_ITERATIONS = (100, 2000)
 # Lucas–Kanade refinement of the matches: window (px of the input) and forward-backward tolerance.
 LK_WINDOW = (15, 15)
@@ -234,6 +242,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # A frame the reference barely sees (a far view) is located from the frame that sees it best: the 3-D
         # reference points that frame sees, tracked into it (PnP), or, with no points, its composed rotation.
         strong = [j for j, ft in fits.items() if ft.inliers >= CHAIN_BELOW]
+        located_ids = set()
         for i in range(1, N):
             direct = fits[i].inliers if i in fits else 0
             if direct >= CHAIN_BELOW or not strong:
@@ -247,16 +256,150 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 R_out[b, i], c_out[b, i], seen_px = located
                 inliers[b, i] = len(seen_px)
                 solved[b, i] = scaled[b, i] = True
+                located_ids.add(i)
                 continue
             fit = pair(i, j, candidates[j])
             if fit is not None and fit.inliers > direct:
                 R_out[b, i] = R_out[b, j] @ fit.R  # R_ref_from_i = R_ref_from_j · R_j_from_i
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
+        # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
+        # that have one: each registered frame's cells triangulated against its best partner, then PnP.
+        registered = [0] + [i for i in range(1, N) if i in located_ids or (i in scale and fits[i].inliers >= CHAIN_BELOW)]
+        if len(registered) == 1:  # no frame is well seen: the best-seen moving one fixes the window's scale
+            seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= SEED_INLIERS]
+            if seeds:
+                k = max(seeds, key=lambda i: fits[i].inliers)
+                c_out[b, k], scaled[b, k] = fits[k].t, True
+                registered.append(k)
+        for i, (R_i, c_i, n) in _register_rest(N, registered, R_out[b], c_out[b], matches, grey[b], Ks[b],
+                                               cell_uv).items():
+            if n > inliers[b, i] or not scaled[b, i]:
+                R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
+                solved[b, i] = scaled[b, i] = True
+                registered.append(i)
+        # A weak rotation (no registration located the frame) is kept only when two independent solves agree:
+        # few inliers on a wide baseline are often a wrong solution. The candidates are the direct solve and those
+        # composed through each registered frame; with no agreeing pair, the best-seen one if it has at least
+        # TRUST_INLIERS, else the rays' conversion.
+        for i in range(1, N):
+            if i in registered or not solved[b, i] or inliers[b, i] >= CHAIN_BELOW:
+                continue
+            candidates = [(fits[i].inliers, fits[i].R, True)] if i in fits else []
+            for j in registered:
+                if j != 0 and (fit := pair(i, j)) is not None:
+                    candidates.append((fit.inliers, R_out[b, j] @ fit.R, False))  # R_ref_from_i via j
+            candidates.sort(key=lambda cand: -cand[0])
+            agreed = next((a for k, a in enumerate(candidates) for c in candidates[k + 1:]
+                           if _angle_deg(a[1].T @ c[1]) < CONFIRM_DEG), None)
+            if agreed is None and candidates and candidates[0][0] >= TRUST_INLIERS:
+                agreed = candidates[0]
+            if agreed is None:
+                R_out[b, i], c_out[b, i] = np.eye(3), 0.0
+                solved[b, i] = scaled[b, i] = False
+                continue
+            R_out[b, i], inliers[b, i] = agreed[1], agreed[0]
+            if not agreed[2]:  # composed: the direct solve's centre is not this rotation's
+                c_out[b, i], scaled[b, i] = 0.0, False
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
     return MatchGeometry(torch.from_numpy(R_out), torch.from_numpy(c_out), torch.from_numpy(solved),
                          torch.from_numpy(scaled), torch.from_numpy(inliers))
+
+
+def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, matches, grey: np.ndarray,
+                   Ks: np.ndarray, cell_uv: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Incremental registration of the frames not in ``registered`` (whose poses ``R`` (N, 3, 3) ``R_ref_from_cam``
+    and centres ``c`` (N, 3) are known, in window units): the pending frame with the most descriptor matches to a
+    registered one is located by PnP on that frame's triangulated cells, then joins it; until none is left or
+    none can be located. Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
+    R, c = R.copy(), c.copy()
+    registered = list(registered)
+    pending = [i for i in range(N) if i not in registered]
+    if not pending or len(registered) < 2:  # one frame alone gives no 3-D points
+        return {}
+    H, W = grey.shape[1:]
+    cache: dict[tuple[int, int], tuple] = {}
+
+    def m(j: int, i: int):
+        if (j, i) not in cache:
+            cache[(j, i)] = matches(j, i)
+        return cache[(j, i)]
+
+    points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    out: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+    tried: set[tuple[int, int]] = set()
+    while pending:
+        options = [(_tracked(m(j, i), grey[j], grey[i]), i, j) for i in pending for j in registered
+                   if (i, j) not in tried]
+        options = [o for o in options if o[0] >= MIN_INLIERS]
+        if not options:
+            break
+        _, i, j = max(options)
+        tried.add((i, j))
+        if j not in points:
+            points[j] = _triangulated_cells(j, registered, R, c, m, grey, Ks)
+        cells_3d, X = points[j]
+        cells_j, uv_j, uv_i = m(j, i)
+        uv_i, ok = refine_subpixel(grey[j], grey[i], uv_j, uv_i)
+        lookup = dict(zip(cells_3d.tolist(), X, strict=True))
+        keep = ok & np.isin(cells_j, cells_3d)
+        if keep.sum() < MIN_INLIERS:
+            continue
+        located = _pnp(uv_i[keep], np.array([lookup[p] for p in cells_j[keep].tolist()]), Ks[i], (W, H))
+        if located is None:
+            continue
+        R[i], c[i] = located[0], located[1]
+        out[i] = (located[0], located[1], located[2])
+        registered.append(i)
+        pending.remove(i)
+    return out
+
+
+def _tracked(m_ji, grey_j: np.ndarray, grey_i: np.ndarray) -> int:
+    """How many of the descriptor matches of j in i survive the Lucas–Kanade refinement."""
+    cells_j, uv_j, uv_i = m_ji
+    return int(refine_subpixel(grey_j, grey_i, uv_j, uv_i)[1].sum())
+
+
+def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, m, grey: np.ndarray,
+                        Ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frame j's cells in 3-D (reference frame, window units) ``(cells (M,), X (M, 3))``, triangulated with the
+    registered partner that gives the most points seen at an angle of at least :data:`MIN_TRIANGULATION_DEG`
+    and reprojecting within :data:`INLIER_PX` in both frames."""
+    from vo.frontend.geometry import triangulate
+
+    best = (np.zeros(0, np.int64), np.zeros((0, 3)))
+    T_ref = {k: _pose(R[k], c[k]) for k in registered}
+    for k in registered:
+        if k == j:
+            continue
+        cells, uv_j, uv_k = m(j, k)
+        uv_k, ok = refine_subpixel(grey[j], grey[k], uv_j, uv_k)
+        if ok.sum() < MIN_INLIERS:
+            continue
+        cells, uv_j, uv_k = cells[ok], uv_j[ok], uv_k[ok]
+        T_k_from_j = np.linalg.inv(T_ref[k]) @ T_ref[j]
+        x_j, x_k = _bearings(uv_j, Ks[j]), _bearings(uv_k, Ks[k])
+        X_j, good = triangulate(np.eye(3), T_k_from_j, x_j, x_k, min_angle_deg=MIN_TRIANGULATION_DEG)
+        X_k = X_j @ T_k_from_j[:3, :3].T + T_k_from_j[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err_j = np.linalg.norm(X_j[:, :2] / X_j[:, 2:] - x_j, axis=1) * Ks[j][0, 0]
+            err_k = np.linalg.norm(X_k[:, :2] / X_k[:, 2:] - x_k, axis=1) * Ks[k][0, 0]
+        good &= (err_j < INLIER_PX) & (err_k < INLIER_PX)
+        if good.sum() > len(best[0]):
+            best = (cells[good], X_j[good] @ R[j].T + c[j])
+    return best
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _pose(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, centre
+    return T
 
 
 def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref: np.ndarray, m_ji, grey, Ks,

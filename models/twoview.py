@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from models.data.windows import CropMode
-from models.evaluation import METHOD_LABELS, Predictor, build_predictors, prepare_frames
+from models.evaluation import METHOD_LABELS, Predictor, build_predictors, predictor_batch
 from vo.errors import InputError
 from vo.geometry import se3_inverse
 from vo.twoview import THRESHOLDS_DEG, pose_auc, pose_errors_deg, read_pairs, rotated_pair
@@ -110,13 +110,9 @@ def evaluate_pairs(pairs_file: str | Path, predictors: list[Predictor], images_d
         window = _PairWindow(images, np.stack([K0, K1]), f"{pair.name0}|{pair.name1}")
         # Ground truth in camera 0's frame, for oracles only: T_world_from_cam = [I, T_cam1_from_cam0⁻¹].
         gt_world = np.stack([np.eye(4), se3_inverse(T_gt[k])])[None]
-        prepared: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        prepared: dict = {}
         for p in predictors:
-            if p.image_size not in prepared:
-                prepared[p.image_size] = prepare_frames(window, p.image_size, CropMode.PAD)
-            ims, Ks = prepared[p.image_size]
-            batch = {"images": torch.from_numpy(ims[None]), "K": torch.from_numpy(Ks[None].astype(np.float32)),
-                     "T_world_from_cam": torch.from_numpy(gt_world)}
+            batch = predictor_batch(p, window, np.arange(2)[None], gt_world, CropMode.PAD, prepared)
             for m, T in p(batch).items():
                 T = np.asarray(T, dtype=np.float64)[0]  # (2, 4, 4)
                 T_pred[m][k] = se3_inverse(T[1]) @ T[0]
