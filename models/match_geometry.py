@@ -18,8 +18,13 @@ already computed:
 
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
-composed). Frames whose solve fails (or whose centre has no scale) keep the classical conversion of the predicted
-rays for their rotation (or centre). Everything runs in float64 on the CPU without gradient: the head learns what
+composed). Frames still without a pose (an orbit's far side, out of the reference's sight) are registered one by
+one through the frames that have one: a registered frame's cells triangulated against its best registered
+partner, tracked into the frame, PnP. A weak solve (under 80 inliers) nothing registered is kept only when a
+second, independent solve (composed through a registered frame) agrees within 3°, or with at least 40 inliers:
+on wide baselines a few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110°
+errors from 12–38 inliers). Frames whose solve fails (or whose centre has no scale) keep the classical
+conversion of the predicted rays for their rotation (or centre). Everything runs in float64 on the CPU without gradient: the head learns what
 this geometry gets wrong, not the geometry. (A bundle adjustment of the whole window on these points was tried
 and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
@@ -35,6 +40,7 @@ import torch.nn.functional as F
 
 from models.config import XFEAT_STRIDE
 from models.matching import cell_centres_px
+from vo.geometry import geodesic_angle_deg, se3_from_Rt
 
 # Grey-level standard deviation (images in [0, 1]) below which a cell counts as flat.
 FLAT_CELL_STD = 0.02
@@ -264,15 +270,15 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
         # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
         # that have one: each registered frame's cells triangulated against its best partner, then PnP.
-        registered = [0] + [i for i in range(1, N) if i in located_ids or (i in scale and fits[i].inliers >= CHAIN_BELOW)]
+        registered = [0] + [i for i in range(1, N)
+                            if i in located_ids or (i in scale and fits[i].inliers >= CHAIN_BELOW)]
         if len(registered) == 1:  # no frame is well seen: the best-seen moving one fixes the window's scale
             seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= SEED_INLIERS]
             if seeds:
                 k = max(seeds, key=lambda i: fits[i].inliers)
                 c_out[b, k], scaled[b, k] = fits[k].t, True
                 registered.append(k)
-        for i, (R_i, c_i, n) in _register_rest(N, registered, R_out[b], c_out[b], matches, grey[b], Ks[b],
-                                               cell_uv).items():
+        for i, (R_i, c_i, n) in _register_rest(N, registered, R_out[b], c_out[b], matches, grey[b], Ks[b]).items():
             if n > inliers[b, i] or not scaled[b, i]:
                 R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
                 solved[b, i] = scaled[b, i] = True
@@ -288,11 +294,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             for j in registered:
                 if j != 0 and (fit := pair(i, j)) is not None:
                     candidates.append((fit.inliers, R_out[b, j] @ fit.R, False))  # R_ref_from_i via j
-            candidates.sort(key=lambda cand: -cand[0])
-            agreed = next((a for k, a in enumerate(candidates) for c in candidates[k + 1:]
-                           if _angle_deg(a[1].T @ c[1]) < CONFIRM_DEG), None)
-            if agreed is None and candidates and candidates[0][0] >= TRUST_INLIERS:
-                agreed = candidates[0]
+            agreed = agreed_rotation(candidates)
             if agreed is None:
                 R_out[b, i], c_out[b, i] = np.eye(3), 0.0
                 solved[b, i] = scaled[b, i] = False
@@ -308,11 +310,12 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
 
 
 def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, matches, grey: np.ndarray,
-                   Ks: np.ndarray, cell_uv: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+                   Ks: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
     """Incremental registration of the frames not in ``registered`` (whose poses ``R`` (N, 3, 3) ``R_ref_from_cam``
-    and centres ``c`` (N, 3) are known, in window units): the pending frame with the most descriptor matches to a
+    and centres ``c`` (N, 3) are known, in window units): the pending frame with the most refined matches to a
     registered one is located by PnP on that frame's triangulated cells, then joins it; until none is left or
-    none can be located. Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
+    none can be located. ``matches(j, i)`` gives frame j's cells found in i (:func:`mutual_matches`).
+    Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
     R, c = R.copy(), c.copy()
     registered = list(registered)
     pending = [i for i in range(N) if i not in registered]
@@ -321,27 +324,27 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     H, W = grey.shape[1:]
     cache: dict[tuple[int, int], tuple] = {}
 
-    def m(j: int, i: int):
+    def tracked(j: int, i: int):
+        """Frame j's cells found in i, refined: ``(cells_j, uv_j, uv_i, ok)``."""
         if (j, i) not in cache:
-            cache[(j, i)] = matches(j, i)
+            cells_j, uv_j, uv_i = matches(j, i)
+            cache[(j, i)] = (cells_j, uv_j, *refine_subpixel(grey[j], grey[i], uv_j, uv_i))
         return cache[(j, i)]
 
     points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     out: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
     tried: set[tuple[int, int]] = set()
     while pending:
-        options = [(_tracked(m(j, i), grey[j], grey[i]), i, j) for i in pending for j in registered
-                   if (i, j) not in tried]
+        options = [(int(tracked(j, i)[3].sum()), i, j) for i in pending for j in registered if (i, j) not in tried]
         options = [o for o in options if o[0] >= MIN_INLIERS]
         if not options:
             break
         _, i, j = max(options)
         tried.add((i, j))
         if j not in points:
-            points[j] = _triangulated_cells(j, registered, R, c, m, grey, Ks)
+            points[j] = _triangulated_cells(j, registered, R, c, tracked, Ks)
         cells_3d, X = points[j]
-        cells_j, uv_j, uv_i = m(j, i)
-        uv_i, ok = refine_subpixel(grey[j], grey[i], uv_j, uv_i)
+        cells_j, _, uv_i, ok = tracked(j, i)
         lookup = dict(zip(cells_3d.tolist(), X, strict=True))
         keep = ok & np.isin(cells_j, cells_3d)
         if keep.sum() < MIN_INLIERS:
@@ -356,26 +359,30 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     return out
 
 
-def _tracked(m_ji, grey_j: np.ndarray, grey_i: np.ndarray) -> int:
-    """How many of the descriptor matches of j in i survive the Lucas–Kanade refinement."""
-    cells_j, uv_j, uv_i = m_ji
-    return int(refine_subpixel(grey_j, grey_i, uv_j, uv_i)[1].sum())
+def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]]) -> tuple[int, np.ndarray, bool] | None:
+    """The solve to keep among a weak frame's ``(inliers, R_ref_from_cam, direct)`` candidates: the best-seen of
+    the best-seen pair that agrees within :data:`CONFIRM_DEG`, else the best-seen one if it has at least
+    :data:`TRUST_INLIERS`, else None."""
+    ranked = sorted(candidates, key=lambda cand: -cand[0])
+    for k, a in enumerate(ranked):
+        if any(float(geodesic_angle_deg(a[1], c[1])) < CONFIRM_DEG for c in ranked[k + 1:]):
+            return a
+    return ranked[0] if ranked and ranked[0][0] >= TRUST_INLIERS else None
 
 
-def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, m, grey: np.ndarray,
-                        Ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, Ks: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """Frame j's cells in 3-D (reference frame, window units) ``(cells (M,), X (M, 3))``, triangulated with the
     registered partner that gives the most points seen at an angle of at least :data:`MIN_TRIANGULATION_DEG`
     and reprojecting within :data:`INLIER_PX` in both frames."""
     from vo.frontend.geometry import triangulate
 
     best = (np.zeros(0, np.int64), np.zeros((0, 3)))
-    T_ref = {k: _pose(R[k], c[k]) for k in registered}
+    T_ref = {k: se3_from_Rt(R[k], c[k]) for k in registered}
     for k in registered:
         if k == j:
             continue
-        cells, uv_j, uv_k = m(j, k)
-        uv_k, ok = refine_subpixel(grey[j], grey[k], uv_j, uv_k)
+        cells, uv_j, uv_k, ok = tracked(j, k)
         if ok.sum() < MIN_INLIERS:
             continue
         cells, uv_j, uv_k = cells[ok], uv_j[ok], uv_k[ok]
@@ -390,16 +397,6 @@ def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndar
         if good.sum() > len(best[0]):
             best = (cells[good], X_j[good] @ R[j].T + c[j])
     return best
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _pose(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, centre
-    return T
 
 
 def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref: np.ndarray, m_ji, grey, Ks,

@@ -284,3 +284,52 @@ def test_opencv_reference_row_recovers_synthetic_walks():
     table = result.to_json()
     assert table["opencv"][ROTATION_METRIC]["4"] >= 0.9
     assert table["opencv"][CENTRE_METRIC]["4"] > table["no_motion"][CENTRE_METRIC]["4"]
+
+
+class _NativeProbe:
+    """A predictor that asks for the frames at their own aspect and records the batch it gets."""
+
+    methods = ("probe",)
+    image_size = 16
+    native_pixels = 16 * 16
+
+    def __call__(self, batch):
+        self.batch = batch
+        B, N = batch["images"].shape[:2]
+        return {"probe": np.tile(np.eye(4), (B, N, 1, 1))}
+
+
+def test_a_predictor_asking_for_native_frames_gets_them_unpadded():
+    from models.evaluation import predictor_batch
+
+    scene = _scene("wide", "c", n=4)  # 20×24 portrait frames
+    window = scene.window([0, 1, 2, 3])
+    rows = np.array([[0, 1, 2], [3, 2, 1]])
+    probe = _NativeProbe()
+    batch = predictor_batch(probe, window, rows, window.T_world_from_cam[rows], "pad", {})
+    assert batch["images"].shape == (2, 3, 3, 16, 16)
+    assert batch["native_images"].shape == (2, 3, 3, 16, 16)  # 20×24 at 256 px: multiples of 8 → 16×16
+    scene = FrameSet("wide", "c", [np.full((16, 48, 3), 100 + k, np.uint8) for k in range(4)],
+                     np.array([[40.0, 0, 23.5], [0, 40.0, 7.5], [0, 0, 1]]), scene.T_world_from_cam)
+    window = scene.window([0, 1, 2, 3])
+    batch = predictor_batch(probe, window, rows, window.T_world_from_cam[rows], "pad", {})
+    native = batch["native_images"]
+    assert native.shape == (2, 3, 3, 8, 24)  # 3:1 at about 256 px, no padding: every pixel is the frame's
+    assert float(native[1, 0].amin()) == pytest.approx(103 / 255)
+    K = batch["native_K"][0, 0].double().numpy()
+    np.testing.assert_allclose(K[:2, :2], np.diag([40.0 * 24 / 48, 40.0 * 8 / 16]))
+    np.testing.assert_allclose(K[:2, 2], [(23.5 + 0.5) * 24 / 48 - 0.5, (7.5 + 0.5) * 8 / 16 - 0.5])
+    probe.native_pixels = 0
+    assert "native_images" not in predictor_batch(probe, window, rows, window.T_world_from_cam[rows], "pad", {})
+
+
+def test_a_match_geometry_model_asks_for_native_frames_and_a_rays_model_does_not():
+    from models.config import PoseGeometry, get_preset
+    from models.evaluation import ModelPredictor
+    from models.network import CameraRayTokenNet
+
+    cfg = get_preset("small")
+    assert cfg.pose.geometry is PoseGeometry.MATCHES
+    assert ModelPredictor(CameraRayTokenNet(cfg)).native_pixels == cfg.image_size ** 2
+    cfg.pose.geometry = PoseGeometry.RAYS
+    assert ModelPredictor(CameraRayTokenNet(cfg)).native_pixels == 0

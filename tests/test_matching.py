@@ -174,3 +174,37 @@ def test_a_fresh_geometric_head_returns_the_match_geometry(walk_window):
     torch.testing.assert_close(R_head, out.geometry.R_world_from_cam[0], atol=1e-5, rtol=0)
     torch.testing.assert_close(out.T_world_from_cam[0, :, :3, 3].double(), out.geometry.centres[0], atol=1e-5,
                                rtol=0)
+
+
+def test_match_geometry_registers_an_orbits_far_side_through_its_neighbours():
+    """Five views 20° apart round an object: the last two (65° and 83° from the reference) share no cell with it,
+    so they are located through the frames between (their cells triangulated, tracked, PnP)."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    window = SyntheticScene(10000, get_preset("small").image_size, 16, "object").window([0, 1, 2, 3, 4])
+    g = _geometry(window, np.stack(window.images))
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    true_rot = [_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in (3, 4)]
+    assert min(true_rot) > 60.0
+    assert bool(g.solved.all()) and bool(g.scaled.all())
+    rot = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 5)]
+    centre = np.linalg.norm(g.centres[0].numpy() - T[:, :3, 3], axis=-1)
+    assert max(rot) < 4.0, rot  # measured 0.5, 1.3, 2.1, 2.7°
+    assert centre.max() < 0.06, centre  # measured up to 0.031
+
+
+def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():
+    from models.match_geometry import CONFIRM_DEG, TRUST_INLIERS, agreed_rotation
+    from vo.geometry import so3_exp
+
+    R = so3_exp(np.array([0.0, 0.3, 0.0]))
+    near = R @ so3_exp(np.array([np.deg2rad(0.5 * CONFIRM_DEG), 0.0, 0.0]))
+    far = so3_exp(np.array([0.0, -0.5, 0.2]))
+    # Two weak solves that agree: the better-seen of them, whatever the best-seen lone one says.
+    kept = agreed_rotation([(25, far, True), (18, near, False), (20, R, False)])
+    assert kept[0] == 20 and kept[1] is R and kept[2] is False
+    assert agreed_rotation([(20, R, True), (25, far, False)]) is None  # they disagree, both weak
+    assert agreed_rotation([(TRUST_INLIERS - 1, R, True)]) is None
+    assert agreed_rotation([(TRUST_INLIERS, R, True), (12, far, False)])[1] is R
+    assert agreed_rotation([]) is None

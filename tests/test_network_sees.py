@@ -174,3 +174,27 @@ def test_real_windows_turn_as_the_camera_did_and_reverse_consistently(estimator,
             loops.append(float(geodesic_angle_deg(R_fwd @ R_back, np.eye(3))))
     assert max(errors) < 3.0 and np.median(errors) < 1.0, errors
     assert max(loops) < 4.0 and np.median(loops) < 1.0, loops  # measured: 0.1–1.0°, 3.1° for the 34° turn
+
+
+def test_evaluation_windows_of_a_road_keep_no_wrong_solve(vo_data):
+    """kitti_seq1 at the evaluation's wide baselines (frames up to 5 s apart on a straight road: true turns under
+    2°): every rotation the match geometry keeps is right; the weak, wrong solves (16–110° off from 12–38
+    inliers before they needed a second solve to agree) are dropped."""
+    from models.data import load_eval_scenes
+    from models.evaluation import orderings, prepare_native_frames
+    from vo.normalize import normalize_sequence
+
+    model, _ = load_model(DEFAULT_CHECKPOINT)
+    scene = load_eval_scenes(f"seq:{vo_data / 'kitti_seq1'}", model.cfg.image_size).scenes[0]
+    errors, solved = [], 0
+    for order in orderings(scene.name, scene.num_frames, 5):
+        window = scene.window(order[:8])
+        images, K = prepare_native_frames(window, model.cfg.image_size ** 2)
+        g = model.solve_geometry(torch.from_numpy(images)[None], torch.from_numpy(K)[None])
+        T, _ = normalize_sequence(window.T_world_from_cam)
+        for i in range(1, 8):
+            if g.solved[0, i]:
+                solved += 1
+                errors.append(float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3])))
+    assert max(errors) < 3.0, errors  # measured: under 2° everywhere
+    assert solved >= 25  # of 35 frames; measured 28
