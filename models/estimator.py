@@ -100,6 +100,9 @@ class NetworkWindowEstimator:
         est = WindowEstimate([f.index for f in frames], T, rays=out.rays[0].double().cpu().numpy(),
                              grid_size=self.cfg.grid_size,
                              timings={"preprocess": t1 - t0, "network": t2 - t1})
+        if self.pose_source is PoseSource.HEAD and out.geometry is not None:
+            # Frames the match geometry could not solve keep the rays' conversion: the back-end trusts them less.
+            est.reliable = (out.geometry.solved & out.geometry.scaled)[0].cpu().numpy()
         if self.render_every and self.model.render_head is not None and self.windows % self.render_every == 0:
             K0 = K[0, -1]
             T_last = torch.as_tensor(T[-1])

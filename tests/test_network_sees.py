@@ -198,3 +198,15 @@ def test_evaluation_windows_of_a_road_keep_no_wrong_solve(vo_data):
                 errors.append(float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3])))
     assert max(errors) < 3.0, errors  # measured: under 2° everywhere
     assert solved >= 25  # of 35 frames; measured 28
+
+
+def test_a_frame_the_match_geometry_cannot_solve_is_marked_unreliable(estimator):
+    """A frame of another room in a walk window: the solve finds nothing, so that frame keeps the rays' conversion
+    and is flagged for the back-end; the walk's own frames are all determined."""
+    import dataclasses
+
+    frames = _walk_frames(3)
+    assert estimator.estimate(frames).reliable.tolist() == [True] * 8
+    stranger = _walk_frames(40, n=1)[0]
+    frames[5] = dataclasses.replace(frames[5], image=stranger.image)
+    assert estimator.estimate(frames).reliable.tolist() == [True] * 5 + [False] + [True] * 2

@@ -88,6 +88,37 @@ class ExplodingEstimator(GroundTruthEstimator):
         return super().estimate(frames)
 
 
+class CorruptingEstimator(GroundTruthEstimator):
+    """The oracle with each window's last frame thrown 0.5 (of the window's extent) sideways and turned 20°, the
+    way a front-end's unsolved frame would be; ``flag`` marks that frame unreliable."""
+
+    def __init__(self, flag: bool):
+        super().__init__(8)
+        self.flag = flag
+
+    def estimate(self, frames):
+        est = super().estimate(frames)
+        est.T_win_from_cam[-1] = est.T_win_from_cam[-1] @ se3_from_Rt(so3_exp(np.array([0.0, 0.35, 0.0])),
+                                                                      np.array([0.5, 0.0, 0.0]))
+        if self.flag:
+            est.reliable = np.arange(len(frames)) < len(frames) - 1
+        return est
+
+
+def test_frames_the_estimator_could_not_determine_barely_pull_the_graph(synthetic_sequence, tmp_path):
+    """Each frame is some window's corrupted last frame once and an exact frame of the next one: flagged, the
+    exact edges win (the error drops by far, and the overlap's scale ignores it); unflagged, the corruption is
+    averaged in."""
+    root, seq = synthetic_sequence
+    err = {}
+    for flag in (False, True):
+        res = run_sequence(open_sequence(root), CorruptingEstimator(flag), tmp_path / str(flag))
+        # The sequence's last frame is only ever a corrupted one: it is left out.
+        r = ate(res.trajectory.T_world_from_cam[:-1], gt_of(seq)[:-1], Alignment.SIM3)
+        err[flag] = r.rmse / r.path_length * 100
+    assert err[True] < 0.5 and err[True] < 0.2 * err[False], err
+
+
 def test_crash_keeps_every_pose_written_so_far(synthetic_sequence, tmp_path):
     root, seq = synthetic_sequence
     with pytest.raises(RuntimeError, match="crashed"):

@@ -35,6 +35,10 @@ from vo.posegraph import GraphConfig, PoseGraph
 
 log = logging.getLogger(__name__)
 
+# Noise multiplier of a window's edges to a frame its estimator could not determine (kept so the frame has a pose,
+# weak enough that the edges of any window that does determine it win).
+UNRELIABLE_SIGMA_FACTOR = 30.0
+
 
 class WindowQuality(StrEnum):
     """How much of a window's geometry its estimator could determine."""
@@ -62,7 +66,9 @@ class WindowEstimate:
 
     ``T_win_from_cam`` is ``(N, 4, 4)``; ``rays`` ``(N, P, 6)`` in the same frame when the estimator has them.
     ``quality`` and ``warnings`` say what the estimator could not determine (the back-end honours them and
-    reports the warnings in the log, the recording and the summary).
+    reports the warnings in the log, the recording and the summary). ``reliable`` (N,) bool marks the frames
+    whose pose the estimator determined (None: all); the back-end gives the others' edges
+    :data:`UNRELIABLE_SIGMA_FACTOR` times the noise and fixes the window's scale on the reliable ones.
     """
 
     frame_indices: list[int]
@@ -75,6 +81,7 @@ class WindowEstimate:
     warnings: list[str] = field(default_factory=list)
     refine: dict[str, float] = field(default_factory=dict)  # a refinement's before/after figures (--refine ba)
     landmarks: WindowLandmarks | None = None  # the front-end's triangulated points, when it has them
+    reliable: np.ndarray | None = None
 
 
 class WindowEstimator(Protocol):
@@ -168,6 +175,7 @@ class VisualOdometry:
         self._last_thumb: np.ndarray | None = None
         self._typical_step = 0.0  # mean keyframe step of the accepted windows (world units)
         self._last_scale = 1.0
+        self._determined: set[int] = set()  # frames some window's estimator determined (WindowEstimate.reliable)
         self._last_kf_gray: np.ndarray | None = None
         self._last_frame: Frame | None = None
         self._frames_since_kf = 0
@@ -301,19 +309,24 @@ class VisualOdometry:
         overlap = [k for k, i in enumerate(ids) if i in self.estimate]
         if self.estimate and not overlap:
             raise InputError(f"window starting at frame {ids[0]} shares no frame with the estimate")
+        reliable = np.ones(len(ids), bool) if est.reliable is None else np.asarray(est.reliable, bool)
         if quality is not WindowQuality.OK:
             self._hold_window(ids, T_win, overlap)
         elif not self.estimate:
-            scale = 1.0 / max(np.linalg.norm(T_win[:, :3, 3] - T_win[0, :3, 3], axis=-1).max(), 1e-12)
-            T_win[:, :3, 3] *= scale
+            extent = np.linalg.norm(T_win[reliable, :3, 3] - T_win[0, :3, 3], axis=-1).max(initial=0.0)
+            T_win[:, :3, 3] *= 1.0 / max(extent, 1e-12)
             T_anchor = se3_inverse(T_win[0])  # frame 0 becomes the world frame
         else:
-            scale = self._window_scale(T_win, ids, overlap)
+            # The scale rests on the overlap frames this window and an earlier one determined, when at least two
+            # are (else on all of the overlap).
+            trusted = [k for k in overlap if reliable[k] and ids[k] in self._determined]
+            scale = self._window_scale(T_win, ids, trusted if len(trusted) >= 2 else overlap)
             T_win[:, :3, 3] *= scale
             a = overlap[0]
             T_anchor = self.estimate[ids[a]] @ se3_inverse(T_win[a])
         if quality is WindowQuality.OK:
-            self._add_window_factors(ids, T_win, overlap, T_anchor)
+            self._add_window_factors(ids, T_win, overlap, T_anchor, reliable)
+            self._determined.update(i for i, ok in zip(ids, reliable, strict=True) if ok)
         self.graph.update()
         # Only this window's poses are refreshed (O(N), not O(graph)); finish() reads the whole graph.
         for i in ids:
@@ -381,7 +394,7 @@ class VisualOdometry:
             self.graph.add_between(ids[a], i, T_ak, sigmas)
 
     def _add_window_factors(self, ids: list[int], T_win: np.ndarray, overlap: list[int],
-                            T_anchor: np.ndarray) -> None:
+                            T_anchor: np.ndarray, reliable: np.ndarray) -> None:
         sig_rot, sig_rel = self._sigmas(T_win, ids, overlap)
         first_window = not self.estimate
         for k, i in enumerate(ids):
@@ -396,7 +409,8 @@ class VisualOdometry:
                 T_ab = relative_pose(T_win[a], T_win[b])
                 length = float(np.linalg.norm(T_ab[:3, 3]))
                 sig_t = max(sig_rel * length, floor)
-                self.graph.add_between(ids[a], ids[b], T_ab, np.array([sig_rot] * 3 + [sig_t] * 3))
+                weight = 1.0 if reliable[a] and reliable[b] else UNRELIABLE_SIGMA_FACTOR
+                self.graph.add_between(ids[a], ids[b], T_ab, weight * np.array([sig_rot] * 3 + [sig_t] * 3))
         if steps.mean() > 0:
             self._typical_step = float(steps.mean())
 
