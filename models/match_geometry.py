@@ -60,9 +60,8 @@ CHAIN_BELOW = 80
 WIDE_BASELINE = 0.5
 # Least ray angle of a point triangulated between two registered frames (the far-side registration).
 MIN_TRIANGULATION_DEG = 1.0
-# Inliers a direct fit needs to seed that registration when no frame is well seen.
-SEED_INLIERS = 30
-# Inliers with which a weak frame's best solve is trusted without a second one agreeing.
+# Inliers with which a weak solve is trusted without a second one agreeing (and may seed the registration when no
+# frame is well seen).
 TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
@@ -273,7 +272,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         registered = [0] + [i for i in range(1, N)
                             if i in located_ids or (i in scale and fits[i].inliers >= CHAIN_BELOW)]
         if len(registered) == 1:  # no frame is well seen: the best-seen moving one fixes the window's scale
-            seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= SEED_INLIERS]
+            seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= TRUST_INLIERS]
             if seeds:
                 k = max(seeds, key=lambda i: fits[i].inliers)
                 c_out[b, k], scaled[b, k] = fits[k].t, True
