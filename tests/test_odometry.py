@@ -119,6 +119,30 @@ def test_frames_the_estimator_could_not_determine_barely_pull_the_graph(syntheti
     assert err[True] < 0.5 and err[True] < 0.2 * err[False], err
 
 
+class FirstWindowUnsureEstimator(GroundTruthEstimator):
+    """The oracle, its first window flagged as determining no frame but the reference."""
+
+    def __init__(self):
+        super().__init__(8)
+        self.calls = 0
+
+    def estimate(self, frames):
+        est = super().estimate(frames)
+        self.calls += 1
+        if self.calls == 1:
+            est.reliable = np.arange(len(frames)) == 0
+        return est
+
+
+def test_a_first_window_with_only_its_reference_determined_keeps_its_scale(synthetic_sequence, tmp_path):
+    root, seq = synthetic_sequence
+    res = run_sequence(open_sequence(root), FirstWindowUnsureEstimator(), tmp_path)
+    r = ate(res.trajectory.T_world_from_cam, gt_of(seq), Alignment.SIM3)
+    assert r.rmse / r.path_length * 100 < 0.1
+    # The first window's extent (not a zero one) sets the scale: its farthest camera at distance 1.
+    assert np.linalg.norm(res.trajectory.T_world_from_cam[:8, :3, 3], axis=-1).max() == pytest.approx(1.0, rel=1e-3)
+
+
 def test_crash_keeps_every_pose_written_so_far(synthetic_sequence, tmp_path):
     root, seq = synthetic_sequence
     with pytest.raises(RuntimeError, match="crashed"):

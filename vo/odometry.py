@@ -313,7 +313,9 @@ class VisualOdometry:
         if quality is not WindowQuality.OK:
             self._hold_window(ids, T_win, overlap)
         elif not self.estimate:
-            extent = np.linalg.norm(T_win[reliable, :3, 3] - T_win[0, :3, 3], axis=-1).max(initial=0.0)
+            # The first window's extent is that of its reliable frames, unless they do not move.
+            spread = np.linalg.norm(T_win[:, :3, 3] - T_win[0, :3, 3], axis=-1)
+            extent = spread[reliable].max() if spread[reliable].max() > 1e-9 else spread.max()
             T_win[:, :3, 3] *= 1.0 / max(extent, 1e-12)
             T_anchor = se3_inverse(T_win[0])  # frame 0 becomes the world frame
         else:
