@@ -20,13 +20,15 @@ A frame the reference barely sees (under 80 inliers: a far view) is located from
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
 composed). Frames still without a pose (an orbit's far side, out of the reference's sight) are registered one by
 one through the frames that have one: a registered frame's cells triangulated against its best registered
-partner, tracked into the frame, PnP. A weak solve (under 80 inliers) nothing registered is kept only when a
-second, independent solve (composed through a registered frame) agrees within 3°, or with at least 40 inliers:
-on wide baselines a few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110°
-errors from 12–38 inliers). Frames whose solve fails (or whose centre has no scale) keep the classical
-conversion of the predicted rays for their rotation (or centre). Everything runs in float64 on the CPU without gradient: the head learns what
-this geometry gets wrong, not the geometry. (A bundle adjustment of the whole window on these points was tried
-and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
+partner, tracked into the frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds
+this). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent solve
+(composed through a registered frame) agrees within 3°, or with at least 40 inliers: on wide baselines a few
+dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
+inliers). Frames whose solve fails (or whose centre has no scale) keep the classical conversion of the predicted
+rays for their rotation (or centre), and the estimator marks them unreliable. Everything runs in float64 on the
+CPU without gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of
+the whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of
+the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
