@@ -103,6 +103,10 @@ class NetworkWindowEstimator:
         if self.pose_source is PoseSource.HEAD and out.geometry is not None:
             # Frames the match geometry could not solve keep the rays' conversion: the back-end trusts them less.
             est.reliable = (out.geometry.solved & out.geometry.scaled)[0].cpu().numpy()
+            if not est.reliable.all():
+                unsolved = ", ".join(str(f.index) for f, ok in zip(frames, est.reliable, strict=True) if not ok)
+                est.warnings.append(f"window at frame {frames[0].index}: the match geometry did not solve frames "
+                                    f"{unsolved}; their poses are the rays' and their edges are weakened")
         if self.render_every and self.model.render_head is not None and self.windows % self.render_every == 0:
             K0 = K[0, -1]
             T_last = torch.as_tensor(T[-1])

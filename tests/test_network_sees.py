@@ -206,7 +206,11 @@ def test_a_frame_the_match_geometry_cannot_solve_is_marked_unreliable(estimator)
     import dataclasses
 
     frames = _walk_frames(3)
-    assert estimator.estimate(frames).reliable.tolist() == [True] * 8
+    est = estimator.estimate(frames)
+    assert est.reliable.tolist() == [True] * 8 and est.warnings == []
     stranger = _walk_frames(40, n=1)[0]
     frames[5] = dataclasses.replace(frames[5], image=stranger.image)
-    assert estimator.estimate(frames).reliable.tolist() == [True] * 5 + [False] + [True] * 2
+    est = estimator.estimate(frames)
+    assert est.reliable.tolist() == [True] * 5 + [False] + [True] * 2
+    assert est.warnings == ["window at frame 0: the match geometry did not solve frames 5; their poses are the "
+                            "rays' and their edges are weakened"]
