@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.config import PoseGeometry
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
 from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
@@ -49,9 +48,7 @@ class NetworkWindowEstimator:
         # Per frame (index, timestamp, pixel sample): the square input, its features and, for a head that starts
         # from the match geometry, the frame at its own aspect and its features.
         self._cache: dict[tuple, dict] = {}
-        cfg = self.cfg
-        self._native_geometry = (self.pose_source is PoseSource.HEAD and cfg.pose.geometric
-                                 and cfg.pose.geometry is PoseGeometry.MATCHES)
+        self._native_geometry = self.pose_source is PoseSource.HEAD and model.uses_match_geometry
 
     @torch.no_grad()
     def estimate(self, frames: list[Frame]) -> WindowEstimate:

@@ -34,7 +34,6 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from models.config import PoseGeometry
 from models.data.windows import BBOX_EVAL_JITTER, CropMode, crop_square, square_window
 from vo.errors import CheckpointError, OutputError
 from vo.geometry import check_pose, nearest_rotation, orthonormalised_pose, se3_from_Rt, umeyama_alignment
@@ -203,9 +202,7 @@ class ModelPredictor:
         self.image_size = int(model.cfg.image_size)
         # A head that starts from the match geometry solves it on the frames at their own aspect, as `vo run`
         # does (padding a wide frame to the square leaves the matching a band of it).
-        pose = model.cfg.pose
-        uses_matches = model.pose_head is not None and pose.geometric and pose.geometry is PoseGeometry.MATCHES
-        self.native_pixels = self.image_size ** 2 if uses_matches else 0
+        self.native_pixels = self.image_size ** 2 if model.uses_match_geometry else 0
         self.grid_size = int(model.cfg.grid_size)
         default = {METHOD_OURS: METHOD_OURS, METHOD_CLASSICAL: METHOD_CLASSICAL}
         self.names = default if names is None else names

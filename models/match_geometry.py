@@ -42,7 +42,7 @@ import torch.nn.functional as F
 
 from models.config import XFEAT_STRIDE
 from models.matching import cell_centres_px
-from vo.geometry import geodesic_angle_deg, se3_from_Rt
+from vo.geometry import geodesic_angle_deg, se3_from_Rt, se3_inverse
 
 # Grey-level standard deviation (images in [0, 1]) below which a cell counts as flat.
 FLAT_CELL_STD = 0.02
@@ -211,8 +211,13 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     inliers = np.zeros((B, N), np.int64)
     for b in range(B):
 
-        def matches(j: int, i: int, b: int = b):
-            return mutual_matches(desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv)
+        found: dict[tuple[int, int], tuple] = {}  # the far-frame steps ask for the same pairs again
+
+        def matches(j: int, i: int, b: int = b, found: dict = found):
+            """Frame j's cells found in frame i (:func:`mutual_matches`), once per pair."""
+            if (j, i) not in found:
+                found[(j, i)] = mutual_matches(desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv)
+            return found[(j, i)]
 
         def pair(i: int, j: int, m=None, b: int = b) -> _PairFit | None:
             """Frame i against frame j: frame j's cells found in frame i, refined, then the relative pose."""
@@ -271,8 +276,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
         # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
         # that have one: each registered frame's cells triangulated against its best partner, then PnP.
-        registered = [0] + [i for i in range(1, N)
-                            if i in located_ids or (i in scale and fits[i].inliers >= CHAIN_BELOW)]
+        registered = [0] + [i for i in range(1, N) if i in located_ids or i in scale]  # scale: well-seen only
         if len(registered) == 1:  # no frame is well seen: the best-seen moving one fixes the window's scale
             seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= TRUST_INLIERS]
             if seeds:
@@ -387,7 +391,7 @@ def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndar
         if ok.sum() < MIN_INLIERS:
             continue
         cells, uv_j, uv_k = cells[ok], uv_j[ok], uv_k[ok]
-        T_k_from_j = np.linalg.inv(T_ref[k]) @ T_ref[j]
+        T_k_from_j = se3_inverse(T_ref[k]) @ T_ref[j]
         x_j, x_k = _bearings(uv_j, Ks[j]), _bearings(uv_k, Ks[k])
         X_j, good = triangulate(np.eye(3), T_k_from_j, x_j, x_k, min_angle_deg=MIN_TRIANGULATION_DEG)
         X_k = X_j @ T_k_from_j[:3, :3].T + T_k_from_j[:3, 3]

@@ -116,6 +116,12 @@ class CameraRayTokenNet(nn.Module):
         if bool((K[..., 0, 0] <= 0).any()) or bool((K[..., 1, 1] <= 0).any()):
             raise ValueError("K must have positive focal lengths")
 
+    @property
+    def uses_match_geometry(self) -> bool:
+        """The pose head starts from the robust solve on the encoder's matches (``pose.geometry = matches``)."""
+        pose = self.cfg.pose
+        return self.pose_head is not None and pose.geometric and pose.geometry is PoseGeometry.MATCHES
+
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """Encoder features of images ``(M, 3, S, S)`` → ``(M, C, h, w)`` (G×G, or the descriptor cells)."""
         if images.requires_grad or any(p.requires_grad for p in self.encoder.parameters()):
@@ -157,8 +163,7 @@ class CameraRayTokenNet(nn.Module):
         if self.pose_head is not None:
             K_f = K.to(d)
             patch_rays = camera_directions(K_f, self.patch_uv.to(d))  # (B, N, P, 3) unit, camera frame
-            if (geometry is None and cfg.pose.geometric and cfg.pose.geometry is PoseGeometry.MATCHES
-                    and images.device.type != "meta"):
+            if geometry is None and self.uses_match_geometry and images.device.type != "meta":
                 geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
             out.geometry = geometry
             quat, t = self.pose_head(fd, d, fm, m, patch_rays, geometry)
