@@ -38,8 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="classical front-end tracks: KLT on corners (default), or ORB / SIFT / XFeat descriptors")
     fe.add_argument("--geometry", choices=["poselib", "opencv"], default="poselib",
                     help="classical front-end robust estimators: PoseLib LO-RANSAC (default) or OpenCV")
-    fe.add_argument("--refine", choices=["none", "ba"], default="none",
-                    help="ba: local bundle adjustment of each window (GTSAM), any front-end's poses as initial values")
+    fe.add_argument("--refine", choices=["none", "ba"], default=None,
+                    help="ba: local bundle adjustment of each window (GTSAM), any front-end's poses as initial "
+                         "values (default: ba for the network front-end, none otherwise)")
     fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
     fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
                     help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
@@ -120,7 +121,7 @@ def frontend_options(args: argparse.Namespace):
                            pose_source=args.pose_source, network_input=args.network_input, device=args.device,
                            render=not args.no_record,
                            features=args.features, geometry=args.geometry, max_features=args.max_features,
-                           refine=getattr(args, "refine", "none"))
+                           refine=getattr(args, "refine", None))
 
 
 def build_estimator(args: argparse.Namespace):

@@ -49,9 +49,22 @@ def test_run_vo_takes_a_path_and_a_name(sequence, tmp_path):
 
 
 def test_network_front_end_through_the_api(sequence, tmp_path):
+    """The network's windows go through the local bundle adjustment by default; ``refine="none"`` turns it off."""
     run = run_vo(sequence, FrontendOptions("network", window=4), out_dir=tmp_path / "n", record=False)
-    assert run.model_name == "small-head" and run.summary["window_size"] == 4
+    assert run.model_name == "small-head-ba" and run.summary["window_size"] == 4
+    assert run.summary["refine"]["windows"] == run.summary["windows"]
+    assert run.summary["refine"]["median_reproj_after_px"] < run.summary["refine"]["median_reproj_before_px"]
     assert np.isfinite(run.trajectory.T_world_from_cam).all() and run.comparison is not None
+    plain = run_vo(sequence, FrontendOptions("network", window=4, refine="none"), out_dir=tmp_path / "p",
+                   record=False)
+    assert plain.model_name == "small-head" and "refine" not in plain.summary
+
+
+def test_only_the_network_front_end_refines_by_default():
+    assert FrontendOptions("network").refinement == "ba"
+    assert FrontendOptions("opencv").refinement == FrontendOptions("oracle").refinement == "none"
+    assert FrontendOptions("opencv", refine="ba").refinement == "ba"
+    assert FrontendOptions("network", refine="none").refinement == "none"
 
 
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):

@@ -51,7 +51,8 @@ class FrontendOptions:
     ``device``, ``render`` (render-head views for the recording), ``network_input`` (``crop``: the centred square
     of each frame, as the square views it was trained on | ``pad``: the whole frame padded to a square). Classical: ``features`` (``klt`` | ``orb`` |
     ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``. Any: ``refine``
-    (``none`` | ``ba``: local bundle adjustment of each window)."""
+    (``none`` | ``ba``: local bundle adjustment of each window; None: the front-end's default,
+    :attr:`default_refine`)."""
 
     kind: Frontend | str = Frontend.NETWORK
     window: int | None = None
@@ -63,7 +64,7 @@ class FrontendOptions:
     features: str = "klt"
     geometry: str = "poselib"
     max_features: int = 2000
-    refine: str = "none"
+    refine: str | None = None
 
     def __post_init__(self):
         try:
@@ -77,15 +78,27 @@ class FrontendOptions:
         """The classical front-end picks keyframes by its own tracks; the others take every frame."""
         return KeyframePolicy.TRACKS if self.kind is Frontend.OPENCV else KeyframePolicy.ALL
 
+    @property
+    def default_refine(self) -> str:
+        """The network's window poses go through the local bundle adjustment: its scale passes from window to
+        window through tracks instead of through the few short baselines of the overlap frames. The classical
+        front-end already places its frames against its own tracks."""
+        return "ba" if self.kind is Frontend.NETWORK else "none"
+
+    @property
+    def refinement(self) -> str:
+        """``refine``, or the front-end's default when it is None."""
+        return self.default_refine if self.refine is None else self.refine
+
 
 def build_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
     """The window estimator ``options`` ask for, and a short name of the model for output names."""
     est, name = _window_estimator(options)
-    if options.refine == "ba":
+    if options.refinement == "ba":
         from vo.frontend.bundle import BundleAdjustedEstimator
 
         return BundleAdjustedEstimator(est), f"{name}-ba"
-    if options.refine != "none":
+    if options.refinement != "none":
         raise ConfigError(f"refine must be 'none' or 'ba', got {options.refine!r}")
     return est, name
 
