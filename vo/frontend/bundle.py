@@ -54,21 +54,33 @@ def _L(j: int) -> int:
 
 def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]]):
     """Linear multi-view triangulation. ``T_cam_from_ref`` ``(V, 4, 4)``; ``obs`` per landmark ``(views (m,),
-    pixels (m, 2))``. Returns points ``(L, 3)`` in the reference frame and their worst reprojection error (px)."""
+    pixels (m, 2))``. Returns points ``(L, 3)`` in the reference frame and their worst reprojection error (px)
+    (inf for a point behind a camera or at infinity)."""
+    L = len(obs)
+    X = np.zeros((L, 3))
+    worst = np.full(L, np.inf)
+    if L == 0:
+        return X, worst
     P = K @ T_cam_from_ref[:, :3]  # (V, 3, 4)
-    X = np.zeros((len(obs), 3))
-    worst = np.full(len(obs), np.inf)
-    for j, (views, px) in enumerate(obs):
-        Pv = P[views]  # (m, 3, 4)
-        A = np.concatenate([px[:, :1] * Pv[:, 2] - Pv[:, 0], px[:, 1:] * Pv[:, 2] - Pv[:, 1]])  # (2m, 4)
-        h = np.linalg.svd(A)[2][-1]
-        if abs(h[3]) < 1e-12:
-            continue
-        X[j] = h[:3] / h[3]
-        x = Pv @ np.append(X[j], 1.0)  # (m, 3)
-        if (x[:, 2] <= 0).any():
-            continue
-        worst[j] = float(np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1).max())
+    m = np.array([len(views) for views, _ in obs])
+    track = np.repeat(np.arange(L), m)  # (M,) the landmark of each observation
+    slot = np.arange(len(track)) - np.repeat(np.cumsum(m) - m, m)  # its place among the landmark's views
+    views = np.concatenate([views for views, _ in obs])
+    px = np.concatenate([pixels for _, pixels in obs])
+    Pv = P[views]  # (M, 3, 4)
+    # Each landmark's DLT rows, zero-padded to the most views (zero rows leave the null vector as it is).
+    A = np.zeros((L, 2 * int(m.max()), 4))
+    A[track, 2 * slot] = px[:, :1] * Pv[:, 2] - Pv[:, 0]
+    A[track, 2 * slot + 1] = px[:, 1:] * Pv[:, 2] - Pv[:, 1]
+    h = np.linalg.svd(A)[2][:, -1]  # (L, 4)
+    finite = np.abs(h[:, 3]) >= 1e-12
+    X[finite] = h[finite, :3] / h[finite, 3:]
+    x = np.einsum("mij,mj->mi", Pv, np.concatenate([X[track], np.ones((len(track), 1))], axis=1))  # (M, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.where(x[:, 2] > 0, np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1), np.inf)
+    worst = np.full(L, -np.inf)
+    np.maximum.at(worst, track, err)
+    worst[~finite] = np.inf
     return X, worst
 
 
