@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.match_geometry import FINER_PIXELS
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
 from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
@@ -85,8 +86,16 @@ class NetworkWindowEstimator:
                     for i, j in enumerate(missing):
                         entries[j]["native_features"] = nf[i]
                 K_native = torch.as_tensor(np.stack([e["native"][1] for e in entries]), device=self.device)[None]
+
+                def finer():  # the frames an octave finer, prepared only for a window that needs them
+                    for e, f in zip(entries, frames, strict=True):
+                        if "finer" not in e:
+                            e["finer"] = prepare_native(f.image, f.intrinsics.K, FINER_PIXELS * S * S)
+                    return (images_to_tensor([e["finer"][0] for e in entries])[None].to(self.device),
+                            torch.as_tensor(np.stack([e["finer"][1] for e in entries]), device=self.device)[None])
+
                 geometry = self.model.solve_geometry(native, K_native,
-                                                     torch.stack([e["native_features"] for e in entries]))
+                                                     torch.stack([e["native_features"] for e in entries]), finer)
         out = self.model(images, K, render_rays=0, features=features, geometry=geometry)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()

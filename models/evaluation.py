@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from models.data.windows import BBOX_EVAL_JITTER, CropMode, crop_square, square_window
+from models.match_geometry import FINER_PIXELS
 from vo.errors import CheckpointError, OutputError
 from vo.geometry import check_pose, nearest_rotation, orthonormalised_pose, se3_from_Rt, umeyama_alignment
 from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
@@ -100,7 +101,8 @@ class Predictor(Protocol):
     those images, and ``T_world_from_cam`` (B, N, 4, 4) float64, the ground truth: only oracles (tests) may
     read it. A predictor whose :attr:`native_pixels` is set (> 0) also gets ``native_images`` (B, N, 3, h, w)
     and ``native_K``: the full frames at their own aspect, about that many pixels (:func:`prepare_native_frames`),
-    when the frames share one size and the evaluation uses full images.
+    when the frames share one size and the evaluation uses full images; and ``finer_images`` / ``finer_K``, the
+    same frames an octave finer (``FINER_PIXELS`` times the pixels), for the windows the solve cannot finish.
     """
 
     methods: tuple[str, ...]
@@ -219,8 +221,9 @@ class ModelPredictor:
         t0 = time.perf_counter()
         geometry = None
         if "native_images" in batch:
-            geometry = self.model.solve_geometry(batch["native_images"].to(self.device),
-                                                 batch["native_K"].to(self.device))
+            geometry = self.model.solve_geometry(
+                batch["native_images"].to(self.device), batch["native_K"].to(self.device),
+                finer=lambda: (batch["finer_images"].to(self.device), batch["finer_K"].to(self.device)))
         out = self.model(images, K, render_rays=0, geometry=geometry)
         preds: dict[str, np.ndarray] = {}
         if METHOD_OURS in self.names:
@@ -294,6 +297,12 @@ def predictor_batch(p: Predictor, window, rows: np.ndarray, T_gt: np.ndarray, cr
             native, K_native = prepared[key]
             batch["native_images"] = torch.from_numpy(native[rows])
             batch["native_K"] = torch.from_numpy(K_native[rows].astype(np.float32))
+            finer = ("native", FINER_PIXELS * pixels)  # for the windows the solve leaves frames unsolved in
+            if finer not in prepared:
+                prepared[finer] = prepare_native_frames(window, FINER_PIXELS * pixels)
+            fine, K_fine = prepared[finer]
+            batch["finer_images"] = torch.from_numpy(fine[rows])
+            batch["finer_K"] = torch.from_numpy(K_fine[rows].astype(np.float32))
     return batch
 
 

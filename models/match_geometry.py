@@ -68,6 +68,8 @@ TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
 RANSAC_ITERATIONS = (100, 2000)
+# A window that leaves frames unsolved is solved again on its frames one octave finer (this many times the pixels).
+FINER_PIXELS = 4
 # Lucas–Kanade refinement of the matches: window (px of the input) and forward-backward tolerance.
 LK_WINDOW = (15, 15)
 LK_FB_PX = 0.5

@@ -13,6 +13,7 @@ the S×S network input.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -184,13 +185,29 @@ class CameraRayTokenNet(nn.Module):
 
     # ------------------------------------------------------------------------------------------ poses
 
-    def solve_geometry(self, images: torch.Tensor, K: torch.Tensor,
-                       features: torch.Tensor | None = None) -> MatchGeometry:
+    def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
+                       finer: Callable[[], tuple[torch.Tensor, torch.Tensor]] | None = None) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
-        with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them."""
+        with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
+
+        ``finer()`` gives the same frames one octave finer (``models.match_geometry.FINER_PIXELS`` times the pixels),
+        ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only when a window leaves frames unsolved
+        (a wide baseline has too few matches between 8×8 cells). Such a window is solved again on them, and
+        that solve is kept when it determines more frames."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
-        return match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
+        geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
+        if finer is None:
+            return geometry
+        determined = (geometry.solved & geometry.scaled).sum(dim=1)  # (B,)
+        retry = torch.nonzero(determined < N).flatten().tolist()
+        fine_images, fine_K = finer() if retry else (None, None)
+        for b in retry:
+            fine = self.solve_geometry(fine_images[b:b + 1], fine_K[b:b + 1])
+            if int((fine.solved & fine.scaled).sum()) > int(determined[b]):
+                for name in ("R_world_from_cam", "centres", "solved", "scaled", "inliers"):
+                    getattr(geometry, name)[b] = getattr(fine, name)[0]
+        return geometry
 
     def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:
         """``T_world_from_cam`` ``(B, N, 4, 4)`` float64 from the predicted rays by the classical conversion

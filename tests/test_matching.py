@@ -194,6 +194,33 @@ def test_match_geometry_registers_an_orbits_far_side_through_its_neighbours():
     assert centre.max() < 0.06, centre  # measured up to 0.031
 
 
+def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
+    """Two views of an object 32.6° apart: at 256² the cells give 39 inliers, too few to trust alone, so the frame
+    is left to the rays; the same views at 512² (``finer``) give a solve within 1° and the right centre."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    def tensors(window):
+        x = torch.from_numpy(np.stack(window.images)).permute(0, 3, 1, 2).float()[None] / 255
+        return x, torch.from_numpy(np.broadcast_to(window.K, (len(window.images), 3, 3)).copy())[None]
+
+    coarse = SyntheticScene(10001, 256, 16, "object").window([0, 2])
+    fine = SyntheticScene(10001, 512, 16, "object").window([0, 2])
+    T, _ = normalize_sequence(coarse.T_world_from_cam)
+    assert 30.0 < _rot_err_deg(np.eye(3), T[1, :3, :3]) < 35.0
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    x, K = tensors(coarse)
+    alone = net.solve_geometry(x, K)
+    assert not bool(alone.solved[0, 1])
+    g = net.solve_geometry(x, K, finer=lambda: tensors(fine))
+    assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 100  # measured 249
+    assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
+    assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
+    # A window solved at the first octave never asks for the finer frames.
+    assert net.solve_geometry(*tensors(SyntheticScene(10002, 256, 16, "object").window([0, 2])),
+                              finer=lambda: pytest.fail("finer frames asked for")).solved.all()
+
+
 def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():
     from models.match_geometry import CONFIRM_DEG, TRUST_INLIERS, agreed_rotation
     from vo.geometry import so3_exp
