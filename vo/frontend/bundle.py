@@ -58,9 +58,8 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
     (inf for a point behind a camera or at infinity)."""
     L = len(obs)
     X = np.zeros((L, 3))
-    worst = np.full(L, np.inf)
     if L == 0:
-        return X, worst
+        return X, np.zeros(0)
     P = K @ T_cam_from_ref[:, :3]  # (V, 3, 4)
     m = np.array([len(views) for views, _ in obs])
     track = np.repeat(np.arange(L), m)  # (M,) the landmark of each observation
