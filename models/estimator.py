@@ -87,12 +87,13 @@ class NetworkWindowEstimator:
                         entries[j]["native_features"] = nf[i]
                 K_native = torch.as_tensor(np.stack([e["native"][1] for e in entries]), device=self.device)[None]
 
-                def finer():  # the frames an octave finer, prepared only for a window that needs them
+                def finer(level: int):  # the frames octaves finer, prepared only for a window that needs them
+                    key = f"finer{level}"
                     for e, f in zip(entries, frames, strict=True):
-                        if "finer" not in e:
-                            e["finer"] = prepare_native(f.image, f.intrinsics.K, FINER_PIXELS * S * S)
-                    return (images_to_tensor([e["finer"][0] for e in entries])[None].to(self.device),
-                            torch.as_tensor(np.stack([e["finer"][1] for e in entries]), device=self.device)[None])
+                        if key not in e:
+                            e[key] = prepare_native(f.image, f.intrinsics.K, FINER_PIXELS ** level * S * S)
+                    return (images_to_tensor([e[key][0] for e in entries])[None].to(self.device),
+                            torch.as_tensor(np.stack([e[key][1] for e in entries]), device=self.device)[None])
 
                 geometry = self.model.solve_geometry(native, K_native,
                                                      torch.stack([e["native_features"] for e in entries]), finer)

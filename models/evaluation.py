@@ -101,8 +101,9 @@ class Predictor(Protocol):
     those images, and ``T_world_from_cam`` (B, N, 4, 4) float64, the ground truth: only oracles (tests) may
     read it. A predictor whose :attr:`native_pixels` is set (> 0) also gets ``native_images`` (B, N, 3, h, w)
     and ``native_K``: the full frames at their own aspect, about that many pixels (:func:`prepare_native_frames`),
-    when the frames share one size and the evaluation uses full images; and ``finer_images`` / ``finer_K``, the
-    same frames an octave finer (``FINER_PIXELS`` times the pixels), for the windows the solve cannot finish.
+    when the frames share one size and the evaluation uses full images; and ``finer``, a callable ``level`` →
+    ``(images, K)`` of the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels),
+    prepared only when a window the solve cannot finish asks for them.
     """
 
     methods: tuple[str, ...]
@@ -223,7 +224,7 @@ class ModelPredictor:
         if "native_images" in batch:
             geometry = self.model.solve_geometry(
                 batch["native_images"].to(self.device), batch["native_K"].to(self.device),
-                finer=lambda: (batch["finer_images"].to(self.device), batch["finer_K"].to(self.device)))
+                finer=lambda level: tuple(x.to(self.device) for x in batch["finer"](level)))
         out = self.model(images, K, render_rays=0, geometry=geometry)
         preds: dict[str, np.ndarray] = {}
         if METHOD_OURS in self.names:
@@ -280,7 +281,7 @@ def prepare_native_frames(window, pixels: int) -> tuple[np.ndarray, np.ndarray] 
 
 
 def predictor_batch(p: Predictor, window, rows: np.ndarray, T_gt: np.ndarray, crop: CropMode,
-                    prepared: dict) -> dict[str, torch.Tensor]:
+                    prepared: dict) -> dict:
     """Predictor ``p``'s batch of the sets ``rows`` (B, N) of ``window``'s frames (see :class:`Predictor`);
     ``prepared`` caches each input size's frames across predictors and N."""
     if p.image_size not in prepared:
@@ -297,12 +298,16 @@ def predictor_batch(p: Predictor, window, rows: np.ndarray, T_gt: np.ndarray, cr
             native, K_native = prepared[key]
             batch["native_images"] = torch.from_numpy(native[rows])
             batch["native_K"] = torch.from_numpy(K_native[rows].astype(np.float32))
-            finer = ("native", FINER_PIXELS * pixels)  # for the windows the solve leaves frames unsolved in
-            if finer not in prepared:
-                prepared[finer] = prepare_native_frames(window, FINER_PIXELS * pixels)
-            fine, K_fine = prepared[finer]
-            batch["finer_images"] = torch.from_numpy(fine[rows])
-            batch["finer_K"] = torch.from_numpy(K_fine[rows].astype(np.float32))
+
+            def finer(level: int) -> tuple[torch.Tensor, torch.Tensor]:
+                """The sets' frames ``level`` octaves finer, prepared once per window when a solve asks."""
+                key = ("native", FINER_PIXELS ** level * pixels)
+                if key not in prepared:
+                    prepared[key] = prepare_native_frames(window, FINER_PIXELS ** level * pixels)
+                fine, K_fine = prepared[key]
+                return torch.from_numpy(fine[rows]), torch.from_numpy(K_fine[rows].astype(np.float32))
+
+            batch["finer"] = finer
     return batch
 
 

@@ -156,7 +156,7 @@ class PoseHead(nn.Module):
             c0 = camera_centre_from_rays(rays)  # (B, N, 3)
             if geometry is not None:
                 dev = R0.device
-                R0 = torch.where(geometry.solved.to(dev)[..., None, None], geometry.R_world_from_cam.to(R0), R0)
+                R0 = geometry.rotations(R0)
                 c0 = torch.where(geometry.scaled.to(dev)[..., None], geometry.centres.to(c0), c0)
             q0 = quat_wxyz_from_rotmat(R0).to(quat_res)
         return F.normalize(quat_multiply_wxyz(q0, quat_res), dim=-1, eps=1e-8), c0.to(t_res) + t_res

@@ -24,9 +24,14 @@ partner, tracked into the frame, PnP (with no well-seen frame, a direct solve of
 this). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent solve
 (composed through a registered frame) agrees within 3°, or with at least 40 inliers: on wide baselines a few
 dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
-inliers). Frames whose solve fails (or whose centre has no scale) keep the classical conversion of the predicted
-rays for their rotation (or centre), and the estimator marks them unreliable. Everything runs in float64 on the
-CPU without gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of
+inliers). Frames the reference's side of the window cannot reach but that see each other (an orbit's far
+side, across a gap wider than the cells match) form a component of their own: seeded by its best pair (at
+least TRUST_INLIERS inliers) and grown by the same registration, it keeps its frames' mutual rotations, and
+the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames
+whose solve fails (or whose centre has no scale), components included, keep the classical conversion of the
+predicted rays for their centre (and, outside a component, for their rotation), and the estimator marks them
+unreliable. Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets
+wrong, not the geometry. (A bundle adjustment of
 the whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of
 the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
@@ -68,8 +73,12 @@ TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
 RANSAC_ITERATIONS = (100, 2000)
-# A window that leaves frames unsolved is solved again on its frames one octave finer (this many times the pixels).
+# A window that leaves frames unsolved is solved again on its frames an octave finer (this many times the pixels),
+# and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells of a 256² frame cannot match, 2-px cells can.
 FINER_PIXELS = 4
+FINER_OCTAVES = 2
+# Rows of the similarity matrix taken at once by the matching (bounds its memory at an octave-finer frame).
+MATCH_BLOCK_ROWS = 2048
 # Lucas–Kanade refinement of the matches: window (px of the input) and forward-backward tolerance.
 LK_WINDOW = (15, 15)
 LK_FB_PX = 0.5
@@ -79,11 +88,39 @@ LK_FB_PX = 0.5
 class MatchGeometry:
     """Poses of B windows of N frames in the reference frame (frame 0 = identity), sequence-normalised."""
 
-    R_world_from_cam: torch.Tensor  # (B, N, 3, 3) float64
+    R_world_from_cam: torch.Tensor  # (B, N, 3, 3) float64; a component's frames: R_anchor_from_cam
     centres: torch.Tensor  # (B, N, 3) float64, the farthest at distance 1 (all zero when nothing moved)
     solved: torch.Tensor  # (B, N) bool: the rotation was solved (frame 0 always); False → the rays' conversion
     scaled: torch.Tensor  # (B, N) bool: the centre was solved too (zero where no translation is observable)
     inliers: torch.Tensor  # (B, N) int64 inlier matches per frame
+    component: torch.Tensor  # (B, N) int64: 0 the reference's side, k ≥ 1 the k-th component out of its sight, -1 none
+
+    FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component")
+
+    @property
+    def trusted(self) -> torch.Tensor:
+        """``(B, N)`` bool: the reference, and frames solved and scaled on at least :data:`CHAIN_BELOW` inliers."""
+        strong = self.solved & self.scaled & (self.inliers >= CHAIN_BELOW)
+        strong[:, 0] = True
+        return strong
+
+    def rotations(self, R_rays: torch.Tensor) -> torch.Tensor:
+        """``R_world_from_cam`` (B, N, 3, 3) of every frame given the rays' conversion ``R_rays`` (same shape): the
+        solve where there is one; a component's rotations turned as one to fit the rays' rotations of its frames
+        best (the projection of Σ R_rays·R_compᵀ onto SO(3)); the rays' conversion elsewhere."""
+        R_geo = self.R_world_from_cam.to(R_rays)
+        solved = self.solved.to(R_rays.device)
+        out = torch.where(solved[..., None, None], R_geo, R_rays)
+        comp = self.component.to(R_rays.device)
+        for b in range(comp.shape[0]):
+            for k in sorted(set(comp[b].tolist()) - {-1, 0}):
+                mask = comp[b] == k
+                M = (R_rays[b, mask] @ R_geo[b, mask].transpose(-1, -2)).sum(dim=0)  # (3, 3)
+                U, _, Vh = torch.linalg.svd(M)
+                flip = torch.ones(3, dtype=M.dtype, device=M.device)
+                flip[2] = torch.det(U @ Vh).sign()
+                out[b, mask] = (U * flip) @ Vh @ R_geo[b, mask]
+        return out
 
 
 def textured_cells(images: torch.Tensor, stride: int = XFEAT_STRIDE) -> torch.Tensor:
@@ -102,28 +139,39 @@ def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def mutual_matches(desc_a: torch.Tensor, desc_b: torch.Tensor, valid_a: torch.Tensor, valid_b: torch.Tensor,
                    cells: tuple[int, int], cell_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of unit descriptors ``(C, D)`` of frames a and b.
+    """Mutual nearest neighbours of unit descriptors ``(C, D)`` of frames a and b, among their valid cells.
 
     Returns ``(cell_a (M,), uv_a (M, 2), uv_b (M, 2))``: the matched cells of a, their centres, and their
-    positions in b to sub-cell precision (a soft-argmax over the 3×3 cells of b around the best one).
+    positions in b to sub-cell precision (a soft-argmax over the valid cells of b in the 3×3 around the best one).
+    The similarities are taken in blocks of rows, so an octave-finer frame (16k cells) never holds C_a × C_b.
     """
     Hc, Wc = cells
-    sim = desc_b @ desc_a.T  # (C_b, C_a)
-    sim = sim.masked_fill(~valid_b[:, None] | ~valid_a[None, :], -2.0)
-    best = sim.argmax(dim=0)  # (C_a,) best cell of b for each cell of a
-    back = sim.argmax(dim=1)
-    a = torch.nonzero((back[best] == torch.arange(len(best))) & valid_a & valid_b[best]).squeeze(1)
-    q = best[a]
+    ia, ib = torch.nonzero(valid_a).squeeze(1), torch.nonzero(valid_b).squeeze(1)
+    if len(ia) == 0 or len(ib) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2))
+    da, db = desc_a[ia], desc_b[ib]
+    best_a = torch.empty(len(ib), dtype=torch.int64)  # per valid cell of b: its best valid cell of a
+    col_max = torch.full((len(ia),), -torch.inf)
+    col_arg = torch.zeros(len(ia), dtype=torch.int64)
+    for r0 in range(0, len(ib), MATCH_BLOCK_ROWS):
+        sim = db[r0:r0 + MATCH_BLOCK_ROWS] @ da.T  # (rows, C_a valid)
+        best_a[r0:r0 + len(sim)] = sim.argmax(dim=1)
+        v, arg = sim.max(dim=0)
+        better = v > col_max  # the first maximum wins, as one argmax over all rows would
+        col_max, col_arg = torch.where(better, v, col_max), torch.where(better, arg + r0, col_arg)
+    a = torch.nonzero(best_a[col_arg] == torch.arange(len(ia))).squeeze(1)  # mutual, in valid-a indices
+    q = ib[col_arg[a]]  # best cell of b (full grid index)
     r, c = q // Wc, q % Wc
     off = torch.arange(-1, 2)
     rows = (r[:, None, None] + off[:, None]).expand(-1, 3, 3)
     cols = (c[:, None, None] + off[None, :]).expand(-1, 3, 3)
-    inside = ((rows >= 0) & (rows < Hc) & (cols >= 0) & (cols < Wc)).reshape(len(a), 9)
     idx = (rows.clamp(0, Hc - 1) * Wc + cols.clamp(0, Wc - 1)).reshape(len(a), 9)
-    s = sim[idx, a[:, None]].masked_fill(~inside, -torch.inf)
+    inside = ((rows >= 0) & (rows < Hc) & (cols >= 0) & (cols < Wc)).reshape(len(a), 9) & valid_b[idx]
+    s = (desc_b[idx] @ da[a][:, :, None]).squeeze(-1).masked_fill(~inside, -torch.inf)  # (M, 9)
     w = torch.softmax(s.double() / REFINE_TEMPERATURE, dim=1).numpy()
+    cell_a = ia[a].numpy()
     uv_b = (w[..., None] * cell_uv[idx.numpy()]).sum(axis=1)
-    return a.numpy(), cell_uv[a.numpy()], uv_b
+    return cell_a, cell_uv[cell_a], uv_b
 
 
 def refine_subpixel(grey_a: np.ndarray, grey_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray
@@ -211,6 +259,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     solved[:, 0] = True
     scaled = solved.copy()
     inliers = np.zeros((B, N), np.int64)
+    component = np.full((B, N), -1, np.int64)
     for b in range(B):
 
         found: dict[tuple[int, int], tuple] = {}  # the far-frame steps ask for the same pairs again
@@ -309,23 +358,63 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             R_out[b, i], inliers[b, i] = agreed[1], agreed[0]
             if not agreed[2]:  # composed: the direct solve's centre is not this rotation's
                 c_out[b, i], scaled[b, i] = 0.0, False
+        component[b, solved[b]] = 0
+        for k, members in enumerate(_components(N, [i for i in range(N) if not solved[b, i]], pair, matches, grey[b],
+                                                Ks[b]), start=1):
+            for i, (R_i, n) in members.items():
+                R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
     return MatchGeometry(torch.from_numpy(R_out), torch.from_numpy(c_out), torch.from_numpy(solved),
-                         torch.from_numpy(scaled), torch.from_numpy(inliers))
+                         torch.from_numpy(scaled), torch.from_numpy(inliers), torch.from_numpy(component))
+
+
+def _components(N: int, pending: list[int], pair, matches, grey: np.ndarray, Ks: np.ndarray
+                ) -> list[dict[int, tuple[np.ndarray, int]]]:
+    """Components of the ``pending`` frames (those the reference's side did not reach) that see each other:
+    each seeded by the pending pair of most mutual matches whose solve has at least :data:`TRUST_INLIERS` inliers
+    and parallax, then grown by :func:`_register_rest` among the pending frames. Returns, per component,
+    ``{frame: (R_anchor_from_cam, inliers)}`` (the anchor is the seed pair's second frame)."""
+    out = []
+    pending = list(pending)
+    failed: set[tuple[int, int]] = set()
+    while len(pending) >= 2:
+        ranked = sorted((len(matches(j, i)[0]), i, j) for i in pending for j in pending if i > j)
+        seed = None
+        for count, i, j in reversed(ranked):
+            if count < TRUST_INLIERS:
+                break
+            if (i, j) in failed:
+                continue
+            fit = pair(i, j)
+            if fit is not None and fit.inliers >= TRUST_INLIERS and fit.parallax >= MIN_PARALLAX_PX:
+                seed = i, j, fit
+                break
+            failed.add((i, j))
+        if seed is None:
+            break
+        i, j, fit = seed
+        R, c = np.tile(np.eye(3), (N, 1, 1)), np.zeros((N, 3))
+        R[i], c[i] = fit.R, fit.t  # frame i in the anchor j's frame, unit baseline
+        members = {j: (np.eye(3), fit.inliers), i: (fit.R, fit.inliers)}
+        grown = _register_rest(N, [j, i], R, c, matches, grey, Ks, candidates=[k for k in pending if k not in members])
+        members.update({k: (R_k, n) for k, (R_k, _, n) in grown.items()})
+        out.append(members)
+        pending = [k for k in pending if k not in members]
+    return out
 
 
 def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, matches, grey: np.ndarray,
-                   Ks: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
-    """Incremental registration of the frames not in ``registered`` (whose poses ``R`` (N, 3, 3) ``R_ref_from_cam``
-    and centres ``c`` (N, 3) are known, in window units): the pending frame with the most refined matches to a
-    registered one is located by PnP on that frame's triangulated cells, then joins it; until none is left or
-    none can be located. ``matches(j, i)`` gives frame j's cells found in i (:func:`mutual_matches`).
-    Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
+                   Ks: np.ndarray, candidates: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Incremental registration of the ``candidates`` (default: the frames not in ``registered``, whose poses
+    ``R`` (N, 3, 3) ``R_ref_from_cam`` and centres ``c`` (N, 3) are known, in window units): the pending frame
+    with the most refined matches to a registered one is located by PnP on that frame's triangulated cells, then
+    joins it; until none is left or none can be located. ``matches(j, i)`` gives frame j's cells found in i
+    (:func:`mutual_matches`). Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
     R, c = R.copy(), c.copy()
     registered = list(registered)
-    pending = [i for i in range(N) if i not in registered]
+    pending = [i for i in range(N) if i not in registered] if candidates is None else list(candidates)
     if not pending or len(registered) < 2:  # one frame alone gives no 3-D points
         return {}
     H, W = grey.shape[1:]

@@ -23,7 +23,7 @@ from models.config import ModelConfig, PoseGeometry
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
-from models.match_geometry import MatchGeometry, match_geometry
+from models.match_geometry import FINER_OCTAVES, MatchGeometry, match_geometry
 from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
@@ -186,27 +186,32 @@ class CameraRayTokenNet(nn.Module):
     # ------------------------------------------------------------------------------------------ poses
 
     def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
-                       finer: Callable[[], tuple[torch.Tensor, torch.Tensor]] | None = None) -> MatchGeometry:
+                       finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
         with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
 
-        ``finer()`` gives the same frames one octave finer (``models.match_geometry.FINER_PIXELS`` times the pixels),
-        ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only when a window leaves frames unsolved
-        (a wide baseline has too few matches between 8×8 cells). Such a window is solved again on them, and
-        that solve is kept when it determines more frames."""
+        ``finer(level)`` gives the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels,
+        ``models.match_geometry``), ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only while a
+        window leaves frames unsolved (a wide baseline has too few matches between 8×8 cells), up to
+        ``FINER_OCTAVES``. Such a window is solved again on them, and that solve is kept when it determines more
+        frames, more of them on strong solves (:attr:`MatchGeometry.trusted`): more cells give a chance solution
+        more inliers (kitti_seq1 at 1024²: two frames at 36 and 48 inliers, 31–36° off, none strong)."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
-        if finer is None:
-            return geometry
-        determined = (geometry.solved & geometry.scaled).sum(dim=1)  # (B,)
-        retry = torch.nonzero(determined < N).flatten().tolist()
-        fine_images, fine_K = finer() if retry else (None, None)
-        for b in retry:
-            fine = self.solve_geometry(fine_images[b:b + 1], fine_K[b:b + 1])
-            if int((fine.solved & fine.scaled).sum()) > int(determined[b]):
-                for name in ("R_world_from_cam", "centres", "solved", "scaled", "inliers"):
-                    getattr(geometry, name)[b] = getattr(fine, name)[0]
+        for level in range(1, FINER_OCTAVES + 1 if finer is not None else 1):
+            determined = (geometry.solved & geometry.scaled).sum(dim=1)  # (B,)
+            trusted = geometry.trusted.sum(dim=1)
+            retry = torch.nonzero(determined < N).flatten().tolist()
+            if not retry:
+                break
+            fine_images, fine_K = finer(level)
+            for b in retry:
+                fine = self.solve_geometry(fine_images[b:b + 1], fine_K[b:b + 1])
+                if (int((fine.solved & fine.scaled).sum()) > int(determined[b])
+                        and int(fine.trusted.sum()) > int(trusted[b])):
+                    for name in MatchGeometry.FIELDS:
+                        getattr(geometry, name)[b] = getattr(fine, name)[0]
         return geometry
 
     def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:

@@ -319,6 +319,19 @@ def test_a_predictor_asking_for_native_frames_gets_them_unpadded():
     K = batch["native_K"][0, 0].double().numpy()
     np.testing.assert_allclose(K[:2, :2], np.diag([40.0 * 24 / 48, 40.0 * 8 / 16]))
     np.testing.assert_allclose(K[:2, 2], [(23.5 + 0.5) * 24 / 48 - 0.5, (7.5 + 0.5) * 8 / 16 - 0.5])
+    # The finer octaves are prepared only when asked, once per window: 4× and 16× the pixels, same rows.
+    prepared = {}
+    batch = predictor_batch(probe, window, rows, window.T_world_from_cam[rows], "pad", prepared)
+    assert ("native", 4 * 256) not in prepared
+    batch["finer"](1)
+    assert ("native", 4 * 256) in prepared and ("native", 16 * 256) not in prepared
+    for level in (1, 2):
+        fine, K_fine = batch["finer"](level)
+        h, w = fine.shape[-2:]
+        assert fine.shape[:3] == (2, 3, 3) and h % 8 == 0 and w % 8 == 0
+        assert 0.7 < h * w / (4 ** level * 256) < 1.3  # about 4^level × the pixels
+        assert float(fine[1, 0].amin()) == pytest.approx(103 / 255, abs=1e-6)
+        np.testing.assert_allclose(K_fine[0, 0, 0, 0].item(), 40.0 * w / 48, rtol=1e-6)
     probe.native_pixels = 0
     assert "native_images" not in predictor_batch(probe, window, rows, window.T_world_from_cam[rows], "pad", {})
 

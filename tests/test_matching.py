@@ -194,6 +194,54 @@ def test_match_geometry_registers_an_orbits_far_side_through_its_neighbours():
     assert centre.max() < 0.06, centre  # measured up to 0.031
 
 
+def test_frames_out_of_the_references_sight_keep_their_mutual_rotations():
+    """An orbit's reference and three views 134–166° round from it: the reference shares no cell with them, but
+    they see each other, so they form a component (seeded by their best pair, grown by PnP) whose mutual
+    rotations are right; the pose head turns it as one onto the rays and keeps those rotations exactly."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    window = SyntheticScene(10000, get_preset("small").image_size, 16, "object").window([0, 7, 8, 9])
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert min(_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in (1, 2, 3)) > 130.0
+    torch.manual_seed(0)
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    x = torch.from_numpy(np.stack(window.images)).permute(0, 3, 1, 2).float()[None] / 255
+    K = torch.from_numpy(np.broadcast_to(window.K, (4, 3, 3)).copy()).float()[None]
+    g = net.solve_geometry(x, K)
+    assert g.solved[0].tolist() == [True, False, False, False] and g.component[0].tolist() == [0, 1, 1, 1]
+    assert not bool(g.scaled[0, 1:].any())  # a component has no scale against the reference
+    R = g.R_world_from_cam[0].numpy()
+    mutual = [_rot_err_deg(R[1].T @ R[i], T[1, :3, :3].T @ T[i, :3, :3]) for i in (2, 3)]
+    assert max(mutual) < 1.0, mutual  # measured 0.11, 0.17°
+    with torch.no_grad():
+        out = net(x, K, render_rays=0, geometry=g)
+    R_head = out.T_world_from_cam[0, :, :3, :3].double().numpy()
+    for i in (2, 3):
+        np.testing.assert_allclose(R_head[1].T @ R_head[i], R[1].T @ R[i], atol=1e-5)
+
+
+def test_a_component_is_turned_onto_the_rays_as_one():
+    """:meth:`MatchGeometry.rotations`: solved frames keep the solve, a component's frames are turned by the one
+    rotation that best fits the rays' (exactly the rays' when they differ from it by one rotation), the rest keep
+    the rays'."""
+    from models.match_geometry import MatchGeometry
+    from vo.geometry import so3_exp
+
+    rng = np.random.default_rng(0)
+    R_geo = torch.from_numpy(np.stack([so3_exp(rng.normal(size=3)) for _ in range(4)]))[None]
+    A = torch.from_numpy(so3_exp(np.array([0.3, -1.2, 2.0])))
+    R_rays = torch.from_numpy(np.stack([so3_exp(rng.normal(size=3)) for _ in range(4)]))[None]
+    R_rays[0, 2:] = A @ R_geo[0, 2:]
+    g = MatchGeometry(R_geo, torch.zeros(1, 4, 3), torch.tensor([[True, False, False, False]]),
+                      torch.tensor([[True, False, False, False]]), torch.zeros(1, 4, dtype=torch.int64),
+                      torch.tensor([[0, -1, 1, 1]]))
+    R = g.rotations(R_rays)
+    torch.testing.assert_close(R[0, 0], R_geo[0, 0], rtol=0, atol=0)
+    torch.testing.assert_close(R[0, 1], R_rays[0, 1], rtol=0, atol=0)
+    torch.testing.assert_close(R[0, 2:], R_rays[0, 2:], rtol=0, atol=1e-12)
+
+
 def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
     """Two views of an object 32.6° apart: at 256² the cells give 39 inliers, too few to trust alone, so the frame
     is left to the rays; the same views at 512² (``finer``) give a solve within 1° and the right centre."""
@@ -212,13 +260,37 @@ def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
     x, K = tensors(coarse)
     alone = net.solve_geometry(x, K)
     assert not bool(alone.solved[0, 1])
-    g = net.solve_geometry(x, K, finer=lambda: tensors(fine))
+    g = net.solve_geometry(x, K, finer=lambda level: tensors(fine) if level == 1 else pytest.fail("level 2 asked"))
     assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 100  # measured 249
     assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
     assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
     # A window solved at the first octave never asks for the finer frames.
     assert net.solve_geometry(*tensors(SyntheticScene(10002, 256, 16, "object").window([0, 2])),
-                              finer=lambda: pytest.fail("finer frames asked for")).solved.all()
+                              finer=lambda level: pytest.fail("finer frames asked for")).solved.all()
+
+
+def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
+    """A hand-held walk's frames 11 and 1 (a 34.7° turn, 256² renders): no solve from the cells of the frames
+    or of the frames at 512²; 2-px cells (the frames at 1024², ``finer(2)``) solve it within 1°."""
+    from models.data.synthetic import SyntheticScene
+    from models.evaluation import prepare_native_frames
+    from vo.normalize import normalize_sequence
+
+    window = SyntheticScene(10000, 256, 16, "trajectory").window([11, 1])
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert 34.0 < _rot_err_deg(np.eye(3), T[1, :3, :3]) < 36.0
+
+    def frames(level):
+        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
+        return torch.from_numpy(images)[None], torch.from_numpy(K.astype(np.float32))[None]
+
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    at_512 = net.solve_geometry(*frames(0), finer=lambda level: frames(1))  # every level given the 512² frames
+    assert not bool(at_512.solved[0, 1])
+    g = net.solve_geometry(*frames(0), finer=frames)
+    assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 150  # measured 354
+    assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
+    assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
 
 
 def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():

@@ -26,3 +26,36 @@ def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
     assert ate["alignment"] == "sim3" and ate["count"] == len(open_sequence(path))
     assert ate["percent_of_path"] < bound, ate["percent_of_path"]
     assert run.summary["refine"]["windows"] == run.summary["windows"]  # every window was adjusted
+
+
+def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data):
+    """kitti_seq1's evaluation set (30, 11, 10): 19 m of forward motion, turns under 1°. At 1024² (the second
+    finer octave) its two frames solve on 36 and 48 inliers 31–36° off; the retry keeps a finer solve only when
+    it determines more frames on strong solves, so no frame of the window ends more than 5° off."""
+    from models.checkpoint import load_model
+    from models.data import DataOptions, load_eval_scenes
+    from models.estimator import DEFAULT_CHECKPOINT
+    from models.evaluation import prepare_native_frames
+    from vo.geometry import geodesic_angle_deg, se3_inverse
+
+    path = vo_data / "kitti_seq1"
+    if not path.is_dir():
+        pytest.skip(f"{path} not present")
+    scene = load_eval_scenes(f"seq:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
+    rows = [30, 11, 10]
+    window = scene.window(rows)
+    model, _ = load_model(DEFAULT_CHECKPOINT)
+
+    def frames(level):
+        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
+        return torch.from_numpy(images)[None], torch.from_numpy(K.astype("float32"))[None]
+
+    alone = model.solve_geometry(*frames(2))
+    T = scene.T_world_from_cam
+    truth = [se3_inverse(T[rows[0]]) @ T[r] for r in rows]
+    assert alone.solved[0].all() and max(
+        float(geodesic_angle_deg(alone.R_world_from_cam[0, i].numpy(), truth[i][:3, :3])) for i in (1, 2)) > 25.0
+    g = model.solve_geometry(*frames(0), finer=frames)
+    errors = [float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), truth[i][:3, :3]))
+              for i in (1, 2) if g.solved[0, i]]
+    assert max(errors, default=0.0) < 5.0, errors
