@@ -18,12 +18,14 @@ already computed:
 
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
-composed). Frames still without a pose (an orbit's far side, out of the reference's sight) are registered one by
-one through the frames that have one: a registered frame's cells triangulated against its best registered
-partner, tracked into the frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds
-this). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent solve
-(composed through a registered frame) agrees within 3°, or with at least 40 inliers: on wide baselines a few
-dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
+composed); so is a well-seen frame when that path is 1.5× stronger at both links (the wider path: a solve can
+be ill-conditioned on a hundred inliers). Frames still without a pose (an orbit's far side, out of the
+reference's sight) are registered one by one through the frames that have one: a registered frame's cells
+triangulated against its best registered partner, tracked into the frame, PnP (with no well-seen frame, a
+direct solve of at least 40 inliers seeds this). A weak solve (under 80 inliers) nothing registered is kept
+only when a second, independent solve (composed through a registered frame) agrees within 3°, or with at least
+40 inliers (not at a finer octave, whose more cells give a chance solution more inliers): on wide baselines a
+few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
 inliers). Frames the reference's side of the window cannot reach but that see each other (an orbit's far
 side, across a gap wider than the cells match) form a component of their own: seeded by its best pair (at
 least TRUST_INLIERS inliers) and grown by the same registration, it keeps its frames' mutual rotations, and
@@ -63,6 +65,10 @@ STILL_PX = 0.05
 MIN_SHARED_DEPTHS = 5
 # Inliers against the reference under which a frame is solved through a better-seen frame of the window.
 CHAIN_BELOW = 80
+# A well-seen frame is located through a strong frame j that has this many times its direct inliers and shares
+# as many times as many matches with it (the wider path): on ngp_fox the true pose explains as many matches as
+# direct solves of 81–95 inliers that are 15–25° off.
+CHAIN_GAIN = 1.5
 # Frames whose parallax is at least this share of the widest baseline's give the reference points' depths.
 WIDE_BASELINE = 0.5
 # Least ray angle of a point triangulated between two registered frames (the far-side registration).
@@ -103,6 +109,17 @@ class MatchGeometry:
         strong = self.solved & self.scaled & (self.inliers >= CHAIN_BELOW)
         strong[:, 0] = True
         return strong
+
+    def take_finer(self, b: int, fine: MatchGeometry) -> bool:
+        """Window ``b``'s solve replaced by ``fine``, a one-window solve of the same frames at a finer octave, when
+        that determines more frames, more of them strong (:attr:`trusted`). Returns whether it was taken."""
+        determined = int((self.solved[b] & self.scaled[b]).sum())
+        if not (int((fine.solved & fine.scaled).sum()) > determined
+                and int(fine.trusted.sum()) > int(self.trusted[b].sum())):
+            return False
+        for name in MatchGeometry.FIELDS:
+            getattr(self, name)[b] = getattr(fine, name)[0]
+        return True
 
     def rotations(self, R_rays: torch.Tensor) -> torch.Tensor:
         """``R_world_from_cam`` (B, N, 3, 3) of every frame given the rays' conversion ``R_rays`` (same shape): the
@@ -238,11 +255,15 @@ def _solve_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 
 
 @torch.no_grad()
-def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor) -> MatchGeometry:
+def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor, confirm_weak: bool = False
+                   ) -> MatchGeometry:
     """The robust geometry of B windows (see the module docstring).
 
     ``descriptors`` (B, N, D, H/8, W/8) pretrained descriptor maps, ``images`` (B, N, 3, H, W) in [0, 1] (any
     aspect: the estimator gives the frames their own), ``K`` (B, N, 3, 3) in pixels of those images.
+    ``confirm_weak``: a weak frame (under CHAIN_BELOW inliers, located by no registration) keeps its rotation
+    only when a second solve agrees, never on its own inliers: for a finer octave, whose more cells give a
+    chance solution more inliers (kitti_seq1 at 1024²: lone solves of 36 and 48 inliers, 31–36° off).
     """
     B, N, D, Hc, Wc = descriptors.shape
     H, W = images.shape[-2:]
@@ -304,13 +325,14 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 [np.median(z_all[p]) for p in cells_3d])[:, None]
         # A frame the reference barely sees (a far view) is located from the frame that sees it best: the 3-D
         # reference points that frame sees, tracked into it (PnP), or, with no points, its composed rotation.
+        # A well-seen frame is, too, where that path is CHAIN_GAIN× stronger at both links.
         strong = [j for j, ft in fits.items() if ft.inliers >= CHAIN_BELOW]
         located_ids = set()
         for i in range(1, N):
             direct = fits[i].inliers if i in fits else 0
-            if direct >= CHAIN_BELOW or not strong:
-                continue
-            candidates = {j: matches(j, i) for j in strong if j != i}
+            need = CHAIN_GAIN * direct if direct >= CHAIN_BELOW else 0
+            candidates = {j: matches(j, i) for j in strong if j != i and fits[j].inliers >= need}
+            candidates = {j: m for j, m in candidates.items() if len(m[0]) >= need}
             if not candidates:
                 continue
             j = max(candidates, key=lambda j: len(candidates[j][0]))
@@ -342,7 +364,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # A weak rotation (no registration located the frame) is kept only when two independent solves agree:
         # few inliers on a wide baseline are often a wrong solution. The candidates are the direct solve and those
         # composed through each registered frame; with no agreeing pair, the best-seen one if it has at least
-        # TRUST_INLIERS, else the rays' conversion.
+        # TRUST_INLIERS (and ``confirm_weak`` is off), else the rays' conversion.
         for i in range(1, N):
             if i in registered or not solved[b, i] or inliers[b, i] >= CHAIN_BELOW:
                 continue
@@ -350,7 +372,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             for j in registered:
                 if j != 0 and (fit := pair(i, j)) is not None:
                     candidates.append((fit.inliers, R_out[b, j] @ fit.R, False))  # R_ref_from_i via j
-            agreed = agreed_rotation(candidates)
+            agreed = agreed_rotation(candidates, alone=None if confirm_weak else TRUST_INLIERS)
             if agreed is None:
                 R_out[b, i], c_out[b, i] = np.eye(3), 0.0
                 solved[b, i] = scaled[b, i] = False
@@ -455,15 +477,16 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     return out
 
 
-def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]]) -> tuple[int, np.ndarray, bool] | None:
+def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]], alone: int | None = TRUST_INLIERS
+                    ) -> tuple[int, np.ndarray, bool] | None:
     """The solve to keep among a weak frame's ``(inliers, R_ref_from_cam, direct)`` candidates: the best-seen of
     the best-seen pair that agrees within :data:`CONFIRM_DEG`, else the best-seen one if it has at least
-    :data:`TRUST_INLIERS`, else None."""
+    ``alone`` inliers (None: never on its own), else None."""
     ranked = sorted(candidates, key=lambda cand: -cand[0])
     for k, a in enumerate(ranked):
         if any(float(geodesic_angle_deg(a[1], c[1])) < CONFIRM_DEG for c in ranked[k + 1:]):
             return a
-    return ranked[0] if ranked and ranked[0][0] >= TRUST_INLIERS else None
+    return ranked[0] if ranked and alone is not None and ranked[0][0] >= alone else None
 
 
 def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, Ks: np.ndarray

@@ -193,25 +193,21 @@ class CameraRayTokenNet(nn.Module):
         ``finer(level)`` gives the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels,
         ``models.match_geometry``), ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only while a
         window leaves frames unsolved (a wide baseline has too few matches between 8×8 cells), up to
-        ``FINER_OCTAVES``. Such a window is solved again on them, and that solve is kept when it determines more
-        frames, more of them on strong solves (:attr:`MatchGeometry.trusted`): more cells give a chance solution
-        more inliers (kitti_seq1 at 1024²: two frames at 36 and 48 inliers, 31–36° off, none strong)."""
+        ``FINER_OCTAVES``. Such a window is solved again on them, its weak frames kept only where a second solve
+        agrees (``confirm_weak``), and that solve is taken when it determines more frames, more of them strong
+        (:meth:`MatchGeometry.take_finer`): more cells give a chance solution more inliers."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
         for level in range(1, FINER_OCTAVES + 1 if finer is not None else 1):
-            determined = (geometry.solved & geometry.scaled).sum(dim=1)  # (B,)
-            trusted = geometry.trusted.sum(dim=1)
-            retry = torch.nonzero(determined < N).flatten().tolist()
+            retry = torch.nonzero((geometry.solved & geometry.scaled).sum(dim=1) < N).flatten().tolist()
             if not retry:
                 break
             fine_images, fine_K = finer(level)
             for b in retry:
-                fine = self.solve_geometry(fine_images[b:b + 1], fine_K[b:b + 1])
-                if (int((fine.solved & fine.scaled).sum()) > int(determined[b])
-                        and int(fine.trusted.sum()) > int(trusted[b])):
-                    for name in MatchGeometry.FIELDS:
-                        getattr(geometry, name)[b] = getattr(fine, name)[0]
+                frames = fine_images[b:b + 1]
+                feats = self.encode(frames.flatten(0, 1))  # (N, 64, H'/8, W'/8)
+                geometry.take_finer(b, match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True))
         return geometry
 
     def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:

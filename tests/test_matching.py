@@ -242,6 +242,32 @@ def test_a_component_is_turned_onto_the_rays_as_one():
     torch.testing.assert_close(R[0, 2:], R_rays[0, 2:], rtol=0, atol=1e-12)
 
 
+def test_a_finer_solve_is_taken_only_when_it_adds_strong_frames():
+    """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames but
+    adds no strong one (≥ CHAIN_BELOW inliers) is refused and changes nothing; one that adds a strong frame is
+    taken whole."""
+    from models.match_geometry import CHAIN_BELOW, MatchGeometry
+    from vo.geometry import so3_exp
+
+    rng = np.random.default_rng(3)
+
+    def geometry(solved, inliers, component):
+        R = torch.from_numpy(np.stack([so3_exp(rng.normal(size=3)) for _ in solved]))[None]
+        return MatchGeometry(R, torch.from_numpy(rng.normal(size=(1, len(solved), 3))), torch.tensor([solved]),
+                             torch.tensor([solved]), torch.tensor([inliers]), torch.tensor([component]))
+
+    coarse = geometry([True, True, False, False], [0, 2 * CHAIN_BELOW, 0, 0], [0, 0, -1, -1])
+    before = {name: getattr(coarse, name).clone() for name in MatchGeometry.FIELDS}
+    weak_only = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
+    assert not coarse.take_finer(0, weak_only)
+    for name in MatchGeometry.FIELDS:
+        assert torch.equal(getattr(coarse, name), before[name]), name
+    fine = geometry([True, True, True, False], [0, 3 * CHAIN_BELOW, CHAIN_BELOW, 0], [0, 0, 0, 1])
+    assert coarse.take_finer(0, fine)
+    for name in MatchGeometry.FIELDS:
+        assert torch.equal(getattr(coarse, name), getattr(fine, name)), name
+
+
 def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
     """Two views of an object 32.6° apart: at 256² the cells give 39 inliers, too few to trust alone, so the frame
     is left to the rays; the same views at 512² (``finer``) give a solve within 1° and the right centre."""
@@ -307,3 +333,5 @@ def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():
     assert agreed_rotation([(TRUST_INLIERS - 1, R, True)]) is None
     assert agreed_rotation([(TRUST_INLIERS, R, True), (12, far, False)])[1] is R
     assert agreed_rotation([]) is None
+    assert agreed_rotation([(TRUST_INLIERS, R, True), (12, far, False)], alone=None) is None  # finer octaves: agreement only
+    assert agreed_rotation([(TRUST_INLIERS, R, True), (12, near, False)], alone=None)[1] is R

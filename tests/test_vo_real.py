@@ -28,10 +28,12 @@ def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
     assert run.summary["refine"]["windows"] == run.summary["windows"]  # every window was adjusted
 
 
-def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data):
-    """kitti_seq1's evaluation set (30, 11, 10): 19 m of forward motion, turns under 1°. At 1024² (the second
-    finer octave) its two frames solve on 36 and 48 inliers 31–36° off; the retry keeps a finer solve only when
-    it determines more frames on strong solves, so no frame of the window ends more than 5° off."""
+@pytest.mark.parametrize("rows", [(30, 11, 10), (30, 11, 10, 43)])
+def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data, rows):
+    """kitti_seq1's evaluation sets (30, 11, 10) and (30, 11, 10, 43): 19 m of forward motion, turns under 1°.
+    At 1024² (the second finer octave) frames 11 and 10 solve alone on 36 and 48 inliers, 31–36° off, beside a
+    strong frame 43 (90 inliers). A finer octave keeps a weak frame only where a second solve agrees, so no frame
+    of the window ends more than 5° off."""
     from models.checkpoint import load_model
     from models.data import DataOptions, load_eval_scenes
     from models.estimator import DEFAULT_CHECKPOINT
@@ -42,8 +44,7 @@ def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data):
     if not path.is_dir():
         pytest.skip(f"{path} not present")
     scene = load_eval_scenes(f"seq:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
-    rows = [30, 11, 10]
-    window = scene.window(rows)
+    window = scene.window(list(rows))
     model, _ = load_model(DEFAULT_CHECKPOINT)
 
     def frames(level):
@@ -53,9 +54,40 @@ def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data):
     alone = model.solve_geometry(*frames(2))
     T = scene.T_world_from_cam
     truth = [se3_inverse(T[rows[0]]) @ T[r] for r in rows]
-    assert alone.solved[0].all() and max(
-        float(geodesic_angle_deg(alone.R_world_from_cam[0, i].numpy(), truth[i][:3, :3])) for i in (1, 2)) > 25.0
+    assert max(float(geodesic_angle_deg(alone.R_world_from_cam[0, i].numpy(), truth[i][:3, :3]))
+               for i in range(1, len(rows)) if alone.solved[0, i]) > 25.0
     g = model.solve_geometry(*frames(0), finer=frames)
     errors = [float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), truth[i][:3, :3]))
-              for i in (1, 2) if g.solved[0, i]]
+              for i in range(1, len(rows)) if g.solved[0, i]]
     assert max(errors, default=0.0) < 5.0, errors
+
+
+def test_a_well_seen_frame_is_located_through_a_better_seen_one_on_ngp_fox(vo_data):
+    """ngp_fox's evaluation set (64, 18, 32, 34, 21, 24, 27, 17), finished at the finer octaves. Solved against
+    the reference alone, frames 18 and 17 come out 15° and 19° off on 95 and 86 inliers (the true pose explains as
+    many matches), and the far frames 32 and 34 37° and 67° off. Located through a frame the reference sees 1.5×
+    better (21, 24 and 27 have 129–267 inliers) where that frame sees them 1.5× better too, every frame ends
+    within 3° (measured 0.1–2.2°)."""
+    from models.checkpoint import load_model
+    from models.data import DataOptions, load_eval_scenes
+    from models.estimator import DEFAULT_CHECKPOINT
+    from models.evaluation import prepare_native_frames
+    from vo.geometry import geodesic_angle_deg, se3_inverse
+
+    path = vo_data / "ngp_fox"
+    if not path.is_dir():
+        pytest.skip(f"{path} not present")
+    scene = load_eval_scenes(f"nerf:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
+    rows = [64, 18, 32, 34, 21, 24, 27, 17]
+    window = scene.window(rows)
+    model, _ = load_model(DEFAULT_CHECKPOINT)
+
+    def frames(level):
+        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
+        return torch.from_numpy(images)[None], torch.from_numpy(K.astype("float32"))[None]
+
+    g = model.solve_geometry(*frames(0), finer=frames)
+    T = scene.T_world_from_cam
+    truth = [se3_inverse(T[rows[0]]) @ T[r] for r in rows]
+    errors = [float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), truth[i][:3, :3])) for i in range(8)]
+    assert g.solved[0].all() and max(errors) < 3.0, errors
