@@ -338,13 +338,15 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             j = max(candidates, key=lambda j: len(candidates[j][0]))
             located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], grey[b], Ks[b], Wc)
             if located is not None:
+                if need and _agree(located[0], R_out[b, i]):
+                    continue  # the wider path confirms the direct solve, which keeps its own scale
                 R_out[b, i], c_out[b, i], seen_px = located
                 inliers[b, i] = len(seen_px)
                 solved[b, i] = scaled[b, i] = True
                 located_ids.add(i)
                 continue
             fit = pair(i, j, candidates[j])
-            if fit is not None and fit.inliers > direct:
+            if fit is not None and fit.inliers > direct and not (need and _agree(R_out[b, j] @ fit.R, R_out[b, i])):
                 R_out[b, i] = R_out[b, j] @ fit.R  # R_ref_from_i = R_ref_from_j · R_j_from_i
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
         # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
@@ -477,6 +479,11 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     return out
 
 
+def _agree(R_a: np.ndarray, R_b: np.ndarray) -> bool:
+    """Two rotations within :data:`CONFIRM_DEG`."""
+    return float(geodesic_angle_deg(R_a, R_b)) < CONFIRM_DEG
+
+
 def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]], alone: int | None = TRUST_INLIERS
                     ) -> tuple[int, np.ndarray, bool] | None:
     """The solve to keep among a weak frame's ``(inliers, R_ref_from_cam, direct)`` candidates: the best-seen of
@@ -484,7 +491,7 @@ def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]], alone: int |
     ``alone`` inliers (None: never on its own), else None."""
     ranked = sorted(candidates, key=lambda cand: -cand[0])
     for k, a in enumerate(ranked):
-        if any(float(geodesic_angle_deg(a[1], c[1])) < CONFIRM_DEG for c in ranked[k + 1:]):
+        if any(_agree(a[1], c[1]) for c in ranked[k + 1:]):
             return a
     return ranked[0] if ranked and alone is not None and ranked[0][0] >= alone else None
 
