@@ -18,8 +18,8 @@ already computed:
 
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
-composed); so is a well-seen frame when that path is 1.5× stronger at both links (the wider path: a solve can
-be ill-conditioned on a hundred inliers). Frames still without a pose (an orbit's far side, out of the
+composed); so is a well-seen frame when that path is 1.5× stronger at both links and disagrees with its direct
+solve by more than 3° (a solve can be ill-conditioned on a hundred inliers). Frames still without a pose (an orbit's far side, out of the
 reference's sight) are registered one by one through the frames that have one: a registered frame's cells
 triangulated against its best registered partner, tracked into the frame, PnP (with no well-seen frame, a
 direct solve of at least 40 inliers seeds this). A weak solve (under 80 inliers) nothing registered is kept
@@ -66,8 +66,8 @@ MIN_SHARED_DEPTHS = 5
 # Inliers against the reference under which a frame is solved through a better-seen frame of the window.
 CHAIN_BELOW = 80
 # A well-seen frame is located through a strong frame j that has this many times its direct inliers and shares
-# as many times as many matches with it (the wider path): on ngp_fox the true pose explains as many matches as
-# direct solves of 81–95 inliers that are 15–25° off.
+# as many times as many matches with it (the wider path), where the two disagree: on ngp_fox the true pose
+# explains as many matches as direct solves of 81–95 inliers that are 15–25° off.
 CHAIN_GAIN = 1.5
 # Frames whose parallax is at least this share of the widest baseline's give the reference points' depths.
 WIDE_BASELINE = 0.5
@@ -325,7 +325,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 [np.median(z_all[p]) for p in cells_3d])[:, None]
         # A frame the reference barely sees (a far view) is located from the frame that sees it best: the 3-D
         # reference points that frame sees, tracked into it (PnP), or, with no points, its composed rotation.
-        # A well-seen frame is, too, where that path is CHAIN_GAIN× stronger at both links.
+        # A well-seen frame is, too, where that path is CHAIN_GAIN× stronger at both links and contradicts it.
         strong = [j for j, ft in fits.items() if ft.inliers >= CHAIN_BELOW]
         located_ids = set()
         for i in range(1, N):
