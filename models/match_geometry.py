@@ -19,10 +19,10 @@ already computed:
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
 composed); so is a well-seen frame when that path is 1.5× stronger at both links and disagrees with its direct
-solve by more than 3° (a solve can be ill-conditioned on a hundred inliers). Frames still without a pose (an orbit's far side, out of the
-reference's sight) are registered one by one through the frames that have one: a registered frame's cells
-triangulated against its best registered partner, tracked into the frame, PnP (with no well-seen frame, a
-direct solve of at least 40 inliers seeds this). A weak solve (under 80 inliers) nothing registered is kept
+solve by more than 3° (a solve can be ill-conditioned on a hundred inliers). Frames still without a pose (an
+orbit's far side, out of the reference's sight) are registered one by one through the frames that have one: a
+registered frame's cells triangulated against its best registered partner, tracked into the frame, PnP (with
+no well-seen frame, a direct solve of at least 40 inliers seeds this). A weak solve (under 80 inliers) nothing registered is kept
 only when a second, independent solve (composed through a registered frame) agrees within 3°, or with at least
 40 inliers (not at a finer octave, whose more cells give a chance solution more inliers): on wide baselines a
 few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
