@@ -109,7 +109,7 @@ class NetworkWindowEstimator:
                              timings={"preprocess": t1 - t0, "network": t2 - t1})
         if self.pose_source is PoseSource.HEAD and out.geometry is not None:
             # Frames the match geometry could not solve keep the rays' conversion: the back-end trusts them less.
-            est.reliable = (out.geometry.solved & out.geometry.scaled)[0].cpu().numpy()
+            est.reliable = out.geometry.determined[0].cpu().numpy()
             if not est.reliable.all():
                 unsolved = ", ".join(str(f.index) for f, ok in zip(frames, est.reliable, strict=True) if not ok)
                 est.warnings.append(f"window at frame {frames[0].index}: the match geometry did not solve frames "

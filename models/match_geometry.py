@@ -19,23 +19,23 @@ already computed:
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
 best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
 composed); so is a well-seen frame when that path is 1.5× stronger at both links and disagrees with its direct
-solve by more than 3° (a solve can be ill-conditioned on a hundred inliers). Frames still without a pose (an
-orbit's far side, out of the reference's sight) are registered one by one through the frames that have one: a
-registered frame's cells triangulated against its best registered partner, tracked into the frame, PnP (with
-no well-seen frame, a direct solve of at least 40 inliers seeds this). A weak solve (under 80 inliers) nothing registered is kept
-only when a second, independent solve (composed through a registered frame) agrees within 3°, or with at least
-40 inliers (not at a finer octave, whose more cells give a chance solution more inliers): on wide baselines a
-few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38
-inliers). Frames the reference's side of the window cannot reach but that see each other (an orbit's far
-side, across a gap wider than the cells match) form a component of their own: seeded by its best pair (at
-least TRUST_INLIERS inliers) and grown by the same registration, it keeps its frames' mutual rotations, and
-the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames
+solve by more than 3° (a solve can be ill-conditioned on a hundred inliers); where it agrees, the frame keeps its
+direct solve, but other frames are registered through its located pose, which fits the 3-D reference points. Frames
+still without a pose (an orbit's far side, out of the reference's sight) are registered one by one through the
+frames that have one: a registered frame's cells triangulated against its best registered partner, tracked into the
+frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds this). A weak solve (under 80
+inliers) nothing registered is kept only when a second, independent solve (composed through a registered frame)
+agrees within 3°, or with at least 40 inliers (not at a finer octave, whose more cells give a chance solution more
+inliers): on wide baselines a few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had
+16–110° errors from 12–38 inliers). Frames the reference's side of the window cannot reach but that see each other
+(an orbit's far side, across a gap wider than the cells match) form a component of their own: seeded by its best
+pair (at least TRUST_INLIERS inliers) and grown by the same registration, it keeps its frames' mutual rotations,
+and the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames
 whose solve fails (or whose centre has no scale), components included, keep the classical conversion of the
 predicted rays for their centre (and, outside a component, for their rotation), and the estimator marks them
-unreliable. Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets
-wrong, not the geometry. (A bundle adjustment of
-the whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of
-the path, kitti_seq1's from 0.18 % to 0.50 %.)
+unreliable. Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong,
+not the geometry. (A bundle adjustment of the whole window on these points was tried and dropped: new_tsukuba's
+Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
@@ -79,8 +79,9 @@ TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
 RANSAC_ITERATIONS = (100, 2000)
-# A window that leaves frames unsolved is solved again on its frames an octave finer (this many times the pixels),
-# and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells of a 256² frame cannot match, 2-px cells can.
+# A window that leaves a frame unsolved, or solved on under CHAIN_BELOW inliers, is solved again on its frames an
+# octave finer (this many times the pixels), and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells
+# of a 256² frame cannot match, 2-px cells can; ngp_fox's weak 256² solves, 6–8° off, come within 1.2° at 1024².
 FINER_PIXELS = 4
 FINER_OCTAVES = 2
 # Rows of the similarity matrix taken at once by the matching (bounds its memory at an octave-finer frame).
@@ -104,17 +105,24 @@ class MatchGeometry:
     FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component")
 
     @property
+    def determined(self) -> torch.Tensor:
+        """``(B, N)`` bool: frames whose rotation and centre were both solved."""
+        return self.solved & self.scaled
+
+    @property
     def trusted(self) -> torch.Tensor:
         """``(B, N)`` bool: the reference, and frames solved and scaled on at least :data:`CHAIN_BELOW` inliers."""
-        strong = self.solved & self.scaled & (self.inliers >= CHAIN_BELOW)
+        strong = self.determined & (self.inliers >= CHAIN_BELOW)
         strong[:, 0] = True
         return strong
 
     def take_finer(self, b: int, fine: MatchGeometry) -> bool:
         """Window ``b``'s solve replaced by ``fine``, a one-window solve of the same frames at a finer octave, when
-        that determines more frames, more of them strong (:attr:`trusted`). Returns whether it was taken."""
-        determined = int((self.solved[b] & self.scaled[b]).sum())
-        if not (int((fine.solved & fine.scaled).sum()) > determined
+        that determines more frames, or all of them, and more of them strong (:attr:`trusted`). Returns
+        whether it was taken. (As many frames, not all, is not enough: on new_tsukuba's set (5, 61, 88, 43) a
+        512² solve of two frames, one more strong, would have kept the 1024² solve of all four from being taken.)"""
+        determined = int(fine.determined.sum())
+        if not ((determined > int(self.determined[b].sum()) or determined == fine.determined.shape[1])
                 and int(fine.trusted.sum()) > int(self.trusted[b].sum())):
             return False
         for name in MatchGeometry.FIELDS:
@@ -328,6 +336,10 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # A well-seen frame is, too, where that path is CHAIN_GAIN× stronger at both links and contradicts it.
         strong = [j for j, ft in fits.items() if ft.inliers >= CHAIN_BELOW]
         located_ids = set()
+        # Where the wider path confirms a direct solve, the frame keeps that solve (and its scale), but other frames
+        # are registered through the located pose: triangulating through ngp_fox's direct solves (1.2° off) left
+        # its far frames 37° and 67° off, through the located ones 1.6° and 2.2°.
+        reg_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for i in range(1, N):
             direct = fits[i].inliers if i in fits else 0
             need = CHAIN_GAIN * direct if direct >= CHAIN_BELOW else 0
@@ -339,7 +351,8 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], grey[b], Ks[b], Wc)
             if located is not None:
                 if need and _agree(located[0], R_out[b, i]):
-                    continue  # the wider path confirms the direct solve, which keeps its own scale
+                    reg_pose[i] = located[:2]  # the direct solve keeps its own pose and scale
+                    continue
                 R_out[b, i], c_out[b, i], seen_px = located
                 inliers[b, i] = len(seen_px)
                 solved[b, i] = scaled[b, i] = True
@@ -358,9 +371,13 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 k = max(seeds, key=lambda i: fits[i].inliers)
                 c_out[b, k], scaled[b, k] = fits[k].t, True
                 registered.append(k)
-        for i, (R_i, c_i, n) in _register_rest(N, registered, R_out[b], c_out[b], matches, grey[b], Ks[b]).items():
+        R_reg, c_reg = R_out[b].copy(), c_out[b].copy()
+        for i, (R_i, c_i) in reg_pose.items():
+            R_reg[i], c_reg[i] = R_i, c_i
+        for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, matches, grey[b], Ks[b]).items():
             if n > inliers[b, i] or not scaled[b, i]:
                 R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
+                R_reg[i] = R_i
                 solved[b, i] = scaled[b, i] = True
                 registered.append(i)
         # A weak rotation (no registration located the frame) is kept only when two independent solves agree:
@@ -373,7 +390,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             candidates = [(fits[i].inliers, fits[i].R, True)] if i in fits else []
             for j in registered:
                 if j != 0 and (fit := pair(i, j)) is not None:
-                    candidates.append((fit.inliers, R_out[b, j] @ fit.R, False))  # R_ref_from_i via j
+                    candidates.append((fit.inliers, R_reg[j] @ fit.R, False))  # R_ref_from_i via j
             agreed = agreed_rotation(candidates, alone=None if confirm_weak else TRUST_INLIERS)
             if agreed is None:
                 R_out[b, i], c_out[b, i] = np.eye(3), 0.0

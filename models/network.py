@@ -192,15 +192,16 @@ class CameraRayTokenNet(nn.Module):
 
         ``finer(level)`` gives the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels,
         ``models.match_geometry``), ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only while a
-        window leaves frames unsolved (a wide baseline has too few matches between 8×8 cells), up to
-        ``FINER_OCTAVES``. Such a window is solved again on them, its weak frames kept only where a second solve
-        agrees (``confirm_weak``), and that solve is taken when it determines more frames, more of them strong
-        (:meth:`MatchGeometry.take_finer`): more cells give a chance solution more inliers."""
+        window has frames that are not strong (:attr:`MatchGeometry.trusted`: unsolved, or solved on few inliers,
+        as a wide baseline has few matches between 8×8 cells), up to ``FINER_OCTAVES``. Such a window is solved
+        again on them, its weak frames kept only where a second solve agrees (``confirm_weak``), and that solve is
+        taken when it determines more frames (or all), more of them strong (:meth:`MatchGeometry.take_finer`):
+        more cells give a chance solution more inliers."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
         for level in range(1, FINER_OCTAVES + 1 if finer is not None else 1):
-            retry = torch.nonzero((geometry.solved & geometry.scaled).sum(dim=1) < N).flatten().tolist()
+            retry = torch.nonzero(geometry.trusted.sum(dim=1) < N).flatten().tolist()
             if not retry:
                 break
             fine_images, fine_K = finer(level)

@@ -245,7 +245,8 @@ def test_a_component_is_turned_onto_the_rays_as_one():
 def test_a_finer_solve_is_taken_only_when_it_adds_strong_frames():
     """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames but
     adds no strong one (≥ CHAIN_BELOW inliers) is refused and changes nothing; one that adds a strong frame is
-    taken whole."""
+    taken whole. For a window determined whole on weak frames, a finer solve that makes one strong is taken, one
+    that does so by losing a frame is refused; for one determined in part, as many frames is not enough."""
     from models.match_geometry import CHAIN_BELOW, MatchGeometry
     from vo.geometry import so3_exp
 
@@ -266,6 +267,18 @@ def test_a_finer_solve_is_taken_only_when_it_adds_strong_frames():
     assert coarse.take_finer(0, fine)
     for name in MatchGeometry.FIELDS:
         assert torch.equal(getattr(coarse, name), getattr(fine, name)), name
+
+    weak = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
+    assert not weak.take_finer(0, geometry([True, True, True, False], [0, 2 * CHAIN_BELOW, CHAIN_BELOW, 0],
+                                           [0, 0, 0, -1]))
+    stronger = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW, CHAIN_BELOW - 1], [0, 0, 0, 0])
+    assert weak.take_finer(0, stronger)
+    assert torch.equal(weak.inliers, stronger.inliers) and torch.equal(weak.centres, stronger.centres)
+
+    part = geometry([True, True, False, True], [0, CHAIN_BELOW - 1, 0, CHAIN_BELOW - 1], [0, 0, -1, 0])
+    assert not part.take_finer(0, geometry([True, True, False, True], [0, CHAIN_BELOW, 0, CHAIN_BELOW - 1],
+                                           [0, 0, -1, 0]))
+    assert part.take_finer(0, geometry([True] * 4, [0, CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0] * 4))
 
 
 def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():

@@ -28,22 +28,24 @@ def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
     assert run.summary["refine"]["windows"] == run.summary["windows"]  # every window was adjusted
 
 
-@pytest.mark.parametrize("rows", [(30, 11, 10), (30, 11, 10, 43)])
-def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data, rows):
-    """kitti_seq1's evaluation sets (30, 11, 10) and (30, 11, 10, 43): 19 m of forward motion, turns under 1°.
-    At 1024² (the second finer octave) frames 11 and 10 solve alone on 36 and 48 inliers, 31–36° off, beside a
-    strong frame 43 (90 inliers). A finer octave keeps a weak frame only where a second solve agrees, so no frame
-    of the window ends more than 5° off."""
+def _real_window(vo_data, source: str, rows):
+    """The shipped model and frames ``rows`` of the real set ``source`` (``seq:NAME`` | ``nerf:NAME`` under
+    ``VO_DATA``; skips when absent): ``(model, frames, truth)``, where ``frames(level)`` gives
+    ``solve_geometry(finer=…)`` the frames ``level`` octaves finer (4^level × 256² pixels at their own aspect) as
+    ``(images (1, N, 3, H, W), K (1, N, 3, 3))`` and ``truth`` the true ``T_first_from_cam`` (N, 4, 4)."""
+    import numpy as np
+
     from models.checkpoint import load_model
     from models.data import DataOptions, load_eval_scenes
     from models.estimator import DEFAULT_CHECKPOINT
     from models.evaluation import prepare_native_frames
-    from vo.geometry import geodesic_angle_deg, se3_inverse
+    from vo.geometry import se3_inverse
 
-    path = vo_data / "kitti_seq1"
+    kind, name = source.split(":")
+    path = vo_data / name
     if not path.is_dir():
         pytest.skip(f"{path} not present")
-    scene = load_eval_scenes(f"seq:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
+    scene = load_eval_scenes(f"{kind}:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
     window = scene.window(list(rows))
     model, _ = load_model(DEFAULT_CHECKPOINT)
 
@@ -51,44 +53,78 @@ def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data, ro
         images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
         return torch.from_numpy(images)[None], torch.from_numpy(K.astype("float32"))[None]
 
+    T = scene.T_world_from_cam
+    return model, frames, np.stack([se3_inverse(T[rows[0]]) @ T[r] for r in rows])
+
+
+def _rotation_errors_deg(geometry, truth) -> list[float]:
+    """Each frame's rotation error (degrees) of a one-window solve against ``truth`` (N, 4, 4)."""
+    from vo.geometry import geodesic_angle_deg
+
+    return [float(geodesic_angle_deg(geometry.R_world_from_cam[0, i].numpy(), truth[i, :3, :3]))
+            for i in range(len(truth))]
+
+
+@pytest.mark.parametrize("rows", [(30, 11, 10), (30, 11, 10, 43)])
+def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data, rows):
+    """kitti_seq1's evaluation sets (30, 11, 10) and (30, 11, 10, 43): 19 m of forward motion, turns under 1°.
+    At 1024² (the second finer octave) frames 11 and 10 solve alone on 36 and 48 inliers, 31–36° off, beside a
+    strong frame 43 (90 inliers). A finer octave keeps a weak frame only where a second solve agrees, so no frame
+    of the window ends more than 5° off."""
+    model, frames, truth = _real_window(vo_data, "seq:kitti_seq1", rows)
     alone = model.solve_geometry(*frames(2))
-    T = scene.T_world_from_cam
-    truth = [se3_inverse(T[rows[0]]) @ T[r] for r in rows]
-    assert max(float(geodesic_angle_deg(alone.R_world_from_cam[0, i].numpy(), truth[i][:3, :3]))
-               for i in range(1, len(rows)) if alone.solved[0, i]) > 25.0
+    assert max(e for e, ok in zip(_rotation_errors_deg(alone, truth), alone.solved[0], strict=True) if ok) > 25.0
     g = model.solve_geometry(*frames(0), finer=frames)
-    errors = [float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), truth[i][:3, :3]))
-              for i in range(1, len(rows)) if g.solved[0, i]]
-    assert max(errors, default=0.0) < 5.0, errors
+    errors = [e for e, ok in zip(_rotation_errors_deg(g, truth), g.solved[0], strict=True) if ok]
+    assert max(errors) < 5.0, errors
 
 
-def test_a_well_seen_frame_is_located_through_a_better_seen_one_on_ngp_fox(vo_data):
-    """ngp_fox's evaluation set (64, 18, 32, 34, 21, 24, 27, 17), finished at the finer octaves. Solved against
-    the reference alone, frames 18 and 17 come out 15° and 19° off on 95 and 86 inliers (the true pose explains as
-    many matches). A frame the reference sees 1.5× better (21, 24 and 27: 129–267 inliers, right within 1.3°)
-    that sees them 1.5× better too disagrees, so they take that path and end within 3° (measured 0.1° and 1.7°).
-    (The far frames 32 and 34, on 46 and 39 inliers, stay 37° and 67° off.)"""
-    from models.checkpoint import load_model
-    from models.data import DataOptions, load_eval_scenes
-    from models.estimator import DEFAULT_CHECKPOINT
-    from models.evaluation import prepare_native_frames
-    from vo.geometry import geodesic_angle_deg, se3_inverse
+FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
 
-    path = vo_data / "ngp_fox"
-    if not path.is_dir():
-        pytest.skip(f"{path} not present")
-    scene = load_eval_scenes(f"nerf:{path}", 256, options=DataOptions(), min_frames=8).scenes[0]
-    rows = [64, 18, 32, 34, 21, 24, 27, 17]
-    window = scene.window(rows)
-    model, _ = load_model(DEFAULT_CHECKPOINT)
 
-    def frames(level):
-        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
-        return torch.from_numpy(images)[None], torch.from_numpy(K.astype("float32"))[None]
+@pytest.fixture(scope="module")
+def fox_geometry(vo_data):
+    """The match geometry of :data:`FOX_ROWS` at the finer octaves and its errors against the truth:
+    ``(geometry, rotation errors (8,) degrees, centre errors (8,))``, the centres in frame 0's frame with the
+    farthest at 1 (the geometry's normalisation)."""
+    import numpy as np
 
+    model, frames, truth = _real_window(vo_data, "nerf:ngp_fox", FOX_ROWS)
     g = model.solve_geometry(*frames(0), finer=frames)
-    T = scene.T_world_from_cam
-    truth = [se3_inverse(T[rows[0]]) @ T[r] for r in rows]
-    errors = [float(geodesic_angle_deg(g.R_world_from_cam[0, i].numpy(), truth[i][:3, :3])) for i in range(8)]
+    centres = truth[:, :3, 3] / np.linalg.norm(truth[:, :3, 3], axis=1).max()
+    return g, np.array(_rotation_errors_deg(g, truth)), np.linalg.norm(g.centres[0].numpy() - centres, axis=1)
+
+
+def test_a_well_seen_frame_is_located_through_a_better_seen_one_on_ngp_fox(fox_geometry):
+    """Solved against the reference alone, frames 18 and 17 of :data:`FOX_ROWS` come out 15° and 19° off on 95
+    and 86 inliers (the true pose explains as many matches). A frame the reference sees 1.5× better (21, 24 and
+    27: 129–267 inliers, right within 1.3°) that sees them 1.5× better too disagrees, so they take that path and
+    end within 3° (measured 0.1° and 1.7°)."""
+    g, errors, _ = fox_geometry
     well_seen = [1, 4, 5, 6, 7]  # frames 18, 21, 24, 27, 17
     assert g.solved[0, well_seen].all() and max(errors[i] for i in well_seen) < 3.0, errors
+
+
+def test_far_frames_are_registered_through_the_located_poses_on_ngp_fox(fox_geometry):
+    """The far frames 32 and 34 of :data:`FOX_ROWS` (under 80 inliers) are registered by triangulating through
+    the well-seen frames. Through frame 21's direct solve (1.2° off, confirmed by the wider path within 3°) they
+    came out 37.5° and 67.3° off, the farthest centre 1.1 off; through its located pose 1.6° and 2.2°, and every
+    centre within 0.04 (bounds: 3° and 0.1, the evaluation's centre threshold)."""
+    g, errors, centre_errors = fox_geometry
+    assert g.determined[0].all()
+    assert errors[2] < 3.0 and errors[3] < 3.0, errors
+    assert centre_errors.max() < 0.1, centre_errors
+
+
+def test_a_window_determined_on_weak_frames_is_solved_again_finer_on_ngp_fox(vo_data):
+    """ngp_fox's set (64, 18, 21, 27): at 256² every frame is solved and scaled, but two on 48–49 inliers, and all
+    6–8° off (18 too, on 147: the solve is ill-conditioned). A window with a frame under CHAIN_BELOW inliers is
+    solved again finer; at 512² and 1024² the frames are strong and within 1.2° (measured 0.2°, 1.2°, 0.2°), so
+    the retry ends with every frame trusted and within 2°."""
+    model, frames, truth = _real_window(vo_data, "nerf:ngp_fox", (64, 18, 21, 27))
+    coarse = model.solve_geometry(*frames(0))
+    errors = _rotation_errors_deg(coarse, truth)
+    assert coarse.determined.all() and not coarse.trusted.all() and max(errors) > 5.0, errors
+    g = model.solve_geometry(*frames(0), finer=frames)
+    errors = _rotation_errors_deg(g, truth)
+    assert g.trusted.all() and max(errors) < 2.0, errors
