@@ -303,9 +303,13 @@ def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
     assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 100  # measured 249
     assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
     assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
-    # A window solved at the first octave never asks for the finer frames.
-    assert net.solve_geometry(*tensors(SyntheticScene(10002, 256, 16, "object").window([0, 2])),
-                              finer=lambda level: pytest.fail("finer frames asked for")).solved.all()
+    # A window whose frames are all strong at the first octave (545 inliers) never asks for the finer frames; one
+    # solved on a weak frame (73 inliers) asks for both octaves (given its own frames again, it keeps its solve).
+    strong = tensors(SyntheticScene(10002, 256, 16, "object").window([0, 1]))
+    assert net.solve_geometry(*strong, finer=lambda level: pytest.fail("finer frames asked for")).trusted.all()
+    weak, asked = tensors(SyntheticScene(10002, 256, 16, "object").window([0, 2])), []
+    g = net.solve_geometry(*weak, finer=lambda level: asked.append(level) or weak)
+    assert asked == [1, 2] and g.determined.all() and not g.trusted.all()
 
 
 def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
