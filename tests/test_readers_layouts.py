@@ -341,8 +341,9 @@ def test_vo_run_with_no_flag_at_all(tmp_path, rng):
 
     write_seven_scenes(tmp_path / "data" / "office" / "seq-01", rng, n=8)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    # A hang guard, not a speed target (207 s measured with two other jobs on the 2 cores).
     proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", "data/office/seq-01"], capture_output=True,
-                          text=True, cwd=tmp_path, env=env, timeout=300)
+                          text=True, cwd=tmp_path, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr
     out = next((tmp_path / "runs").iterdir())
     summary = json.loads((out / "summary.json").read_text())
