@@ -391,7 +391,7 @@ def test_stream_to_live_viewer_and_file(tmp_path):
         time.sleep(0.3)
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(timeout=20)
+        server.wait(timeout=60)  # a hang guard: on a loaded machine the viewer took over 20 s to save and exit
     for path in (received, own):
         series = with_component(read_rows(path)["/metrics/x"], "Scalars:scalars")
         assert [r["Scalars:scalars"][0] for r in series] == [0.0, 1.0, 2.0, 3.0, 4.0], path
