@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.match_geometry import FINER_PIXELS
+from models.match_geometry import FINER_PIXELS, FrameMemo
 from models.network import CameraRayTokenNet
 from vo.frames import Frame
 from vo.geometry import orthonormalised_pose, se3_from_Rt, so3_exp
@@ -49,6 +49,7 @@ class NetworkWindowEstimator:
         # Per frame (index, timestamp, pixel sample): the square input, its features and, for a head that starts
         # from the match geometry, the frame at its own aspect and its features.
         self._cache: dict[tuple, dict] = {}
+        self._memo = FrameMemo()  # the frames' finer descriptors, and their pairs' matches and solves
         self._native_geometry = self.pose_source is PoseSource.HEAD and model.uses_match_geometry
 
     @torch.no_grad()
@@ -59,6 +60,7 @@ class NetworkWindowEstimator:
         # includes a sample of the pixels, so another frame under the same index is never taken for it.
         keys = [(f.index, f.timestamp, hash(f.image[::16, ::16].tobytes())) for f in frames]
         self._cache = {k: v for k, v in self._cache.items() if k in set(keys)}
+        self._memo.keep(keys)
         new = [j for j, k in enumerate(keys) if k not in self._cache]
         for j in new:
             f = frames[j]
@@ -96,7 +98,8 @@ class NetworkWindowEstimator:
                             torch.as_tensor(np.stack([e[key][1] for e in entries]), device=self.device)[None])
 
                 geometry = self.model.solve_geometry(native, K_native,
-                                                     torch.stack([e["native_features"] for e in entries]), finer)
+                                                     torch.stack([e["native_features"] for e in entries]), finer,
+                                                     frame_keys=[keys], memo=self._memo)
         out = self.model(images, K, render_rays=0, features=features, geometry=geometry)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()

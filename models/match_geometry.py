@@ -40,6 +40,7 @@ Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -146,6 +147,32 @@ class MatchGeometry:
                 flip[2] = torch.det(U @ Vh).sign()
                 out[b, mask] = (U * flip) @ Vh @ R_geo[b, mask]
         return out
+
+
+class FrameMemo:
+    """What is computed of a sequence's frames alone or in pairs (descriptors at an octave, matches, pair solves),
+    kept across its windows: a sliding window meets most of its frames and pairs again. Entries are keyed by
+    ``(kind, octave, frame key, …)``; the frames' keys are the caller's, and must change with the pixels."""
+
+    def __init__(self) -> None:
+        self._store: dict[tuple, object] = {}
+
+    def __call__(self, key: tuple, compute: Callable[[], object]):
+        """The entry ``key``, computed once."""
+        if key not in self._store:
+            self._store[key] = compute()
+        return self._store[key]
+
+    def __contains__(self, key: tuple) -> bool:
+        return key in self._store
+
+    def __getitem__(self, key: tuple):
+        return self._store[key]
+
+    def keep(self, frame_keys: Sequence[Hashable]) -> None:
+        """Drops the entries of frames not in ``frame_keys`` (those that left the window)."""
+        live = set(frame_keys)
+        self._store = {k: v for k, v in self._store.items() if all(f in live for f in k[2:])}
 
 
 def textured_cells(images: torch.Tensor, stride: int = XFEAT_STRIDE) -> torch.Tensor:
@@ -263,7 +290,8 @@ def _solve_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 
 
 @torch.no_grad()
-def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor, confirm_weak: bool = False
+def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor, confirm_weak: bool = False,
+                   frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None
                    ) -> MatchGeometry:
     """The robust geometry of B windows (see the module docstring).
 
@@ -272,7 +300,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     ``confirm_weak``: a weak frame (under CHAIN_BELOW inliers, located by no registration) keeps its rotation
     only when a second solve agrees, never on its own inliers: for a finer octave, whose more cells give a
     chance solution more inliers (kitti_seq1 at 1024²: lone solves of 36 and 48 inliers, 31–36° off).
+    ``frame_keys`` (B lists of N keys) name the frames in ``memo``, which keeps what is computed of two frames
+    alone for the next windows (the defaults: the window's own positions, in a memo of this call).
     """
+    if (frame_keys is None) != (memo is None):
+        raise ValueError("frame_keys and memo go together")
     B, N, D, Hc, Wc = descriptors.shape
     H, W = images.shape[-2:]
     if (Hc, Wc) != (H // XFEAT_STRIDE, W // XFEAT_STRIDE):
@@ -291,19 +323,27 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     component = np.full((B, N), -1, np.int64)
     for b in range(B):
 
-        found: dict[tuple[int, int], tuple] = {}  # the far-frame steps ask for the same pairs again
+        keys = list(range(N)) if frame_keys is None else list(frame_keys[b])
+        window_memo = FrameMemo() if memo is None else memo  # the far-frame steps ask for the same pairs again
 
-        def matches(j: int, i: int, b: int = b, found: dict = found):
-            """Frame j's cells found in frame i (:func:`mutual_matches`), once per pair."""
-            if (j, i) not in found:
-                found[(j, i)] = mutual_matches(desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv)
-            return found[(j, i)]
+        def matches(j: int, i: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo):
+            """Frame j's cells found in frame i (:func:`mutual_matches`)."""
+            return memo(("matches", (Hc, Wc), keys[j], keys[i]), lambda: mutual_matches(
+                desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv))
 
-        def pair(i: int, j: int, m=None, b: int = b) -> _PairFit | None:
+        def tracked(j: int, i: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo):
+            """Frame j's cells found in i, refined: ``(cells_j, uv_j, uv_i, ok)`` (:func:`refine_subpixel`)."""
+            def refine():
+                cells_j, uv_j, uv_i = matches(j, i)
+                return (cells_j, uv_j, *refine_subpixel(grey[b, j], grey[b, i], uv_j, uv_i))
+            return memo(("tracked", (Hc, Wc), keys[j], keys[i]), refine)
+
+        def pair(i: int, j: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo) -> _PairFit | None:
             """Frame i against frame j: frame j's cells found in frame i, refined, then the relative pose."""
-            cells_j, uv_j, uv_i = m or matches(j, i)
-            uv_i, ok = refine_subpixel(grey[b, j], grey[b, i], uv_j, uv_i)
-            return _solve_pair(uv_i[ok], uv_j[ok], Ks[b, i], Ks[b, j], cells_j[ok])
+            def solve():
+                cells_j, uv_j, uv_i, ok = tracked(j, i)
+                return _solve_pair(uv_i[ok], uv_j[ok], Ks[b, i], Ks[b, j], cells_j[ok])
+            return memo(("pair", (Hc, Wc), keys[i], keys[j]), solve)
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
         # Scales: each moving frame's depths of the reference cells against those of the widest baseline.
@@ -358,7 +398,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 solved[b, i] = scaled[b, i] = True
                 located_ids.add(i)
                 continue
-            fit = pair(i, j, candidates[j])
+            fit = pair(i, j)
             if fit is not None and fit.inliers > direct and not (need and _agree(R_out[b, j] @ fit.R, R_out[b, i])):
                 R_out[b, i] = R_out[b, j] @ fit.R  # R_ref_from_i = R_ref_from_j · R_j_from_i
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
@@ -374,7 +414,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         R_reg, c_reg = R_out[b].copy(), c_out[b].copy()
         for i, (R_i, c_i) in reg_pose.items():
             R_reg[i], c_reg[i] = R_i, c_i
-        for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, matches, grey[b], Ks[b]).items():
+        for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, tracked, grey[b], Ks[b]).items():
             if n > inliers[b, i] or not scaled[b, i]:
                 R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
                 R_reg[i] = R_i
@@ -400,8 +440,8 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             if not agreed[2]:  # composed: the direct solve's centre is not this rotation's
                 c_out[b, i], scaled[b, i] = 0.0, False
         component[b, solved[b]] = 0
-        for k, members in enumerate(_components(N, [i for i in range(N) if not solved[b, i]], pair, matches, grey[b],
-                                                Ks[b]), start=1):
+        for k, members in enumerate(_components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked,
+                                                grey[b], Ks[b]), start=1):
             for i, (R_i, n) in members.items():
                 R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k
         extent = np.linalg.norm(c_out[b], axis=-1).max()
@@ -411,7 +451,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                          torch.from_numpy(scaled), torch.from_numpy(inliers), torch.from_numpy(component))
 
 
-def _components(N: int, pending: list[int], pair, matches, grey: np.ndarray, Ks: np.ndarray
+def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.ndarray, Ks: np.ndarray
                 ) -> list[dict[int, tuple[np.ndarray, int]]]:
     """Components of the ``pending`` frames (those the reference's side did not reach) that see each other:
     each seeded by the pending pair of most mutual matches whose solve has at least :data:`TRUST_INLIERS` inliers
@@ -439,35 +479,26 @@ def _components(N: int, pending: list[int], pair, matches, grey: np.ndarray, Ks:
         R, c = np.tile(np.eye(3), (N, 1, 1)), np.zeros((N, 3))
         R[i], c[i] = fit.R, fit.t  # frame i in the anchor j's frame, unit baseline
         members = {j: (np.eye(3), fit.inliers), i: (fit.R, fit.inliers)}
-        grown = _register_rest(N, [j, i], R, c, matches, grey, Ks, candidates=[k for k in pending if k not in members])
+        grown = _register_rest(N, [j, i], R, c, tracked, grey, Ks, candidates=[k for k in pending if k not in members])
         members.update({k: (R_k, n) for k, (R_k, _, n) in grown.items()})
         out.append(members)
         pending = [k for k in pending if k not in members]
     return out
 
 
-def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, matches, grey: np.ndarray,
+def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, grey: np.ndarray,
                    Ks: np.ndarray, candidates: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
     """Incremental registration of the ``candidates`` (default: the frames not in ``registered``, whose poses
     ``R`` (N, 3, 3) ``R_ref_from_cam`` and centres ``c`` (N, 3) are known, in window units): the pending frame
     with the most refined matches to a registered one is located by PnP on that frame's triangulated cells, then
-    joins it; until none is left or none can be located. ``matches(j, i)`` gives frame j's cells found in i
-    (:func:`mutual_matches`). Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
+    joins it; until none is left or none can be located. ``tracked(j, i)`` gives frame j's cells found in i,
+    refined: ``(cells_j, uv_j, uv_i, ok)``. Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
     R, c = R.copy(), c.copy()
     registered = list(registered)
     pending = [i for i in range(N) if i not in registered] if candidates is None else list(candidates)
     if not pending or len(registered) < 2:  # one frame alone gives no 3-D points
         return {}
     H, W = grey.shape[1:]
-    cache: dict[tuple[int, int], tuple] = {}
-
-    def tracked(j: int, i: int):
-        """Frame j's cells found in i, refined: ``(cells_j, uv_j, uv_i, ok)``."""
-        if (j, i) not in cache:
-            cells_j, uv_j, uv_i = matches(j, i)
-            cache[(j, i)] = (cells_j, uv_j, *refine_subpixel(grey[j], grey[i], uv_j, uv_i))
-        return cache[(j, i)]
-
     points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     out: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
     tried: set[tuple[int, int]] = set()

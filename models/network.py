@@ -13,7 +13,7 @@ the S×S network input.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -23,7 +23,7 @@ from models.config import ModelConfig, PoseGeometry
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
-from models.match_geometry import FINER_OCTAVES, MatchGeometry, match_geometry
+from models.match_geometry import FINER_OCTAVES, FrameMemo, MatchGeometry, match_geometry
 from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
@@ -186,7 +186,9 @@ class CameraRayTokenNet(nn.Module):
     # ------------------------------------------------------------------------------------------ poses
 
     def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
-                       finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None) -> MatchGeometry:
+                       finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
+                       frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None
+                       ) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
         with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
 
@@ -196,10 +198,11 @@ class CameraRayTokenNet(nn.Module):
         as a wide baseline has few matches between 8×8 cells), up to ``FINER_OCTAVES``. Such a window is solved
         again on them, its weak frames kept only where a second solve agrees (``confirm_weak``), and that solve is
         taken when it determines more frames (or all), more of them strong (:meth:`MatchGeometry.take_finer`):
-        more cells give a chance solution more inliers."""
+        more cells give a chance solution more inliers. ``frame_keys`` and ``memo`` (:class:`FrameMemo`) keep the
+        finer frames' descriptors and every pair's matches and solve for the next windows of a sequence."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
-        geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K)
+        geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K, frame_keys=frame_keys, memo=memo)
         for level in range(1, FINER_OCTAVES + 1 if finer is not None else 1):
             retry = torch.nonzero(geometry.trusted.sum(dim=1) < N).flatten().tolist()
             if not retry:
@@ -207,9 +210,24 @@ class CameraRayTokenNet(nn.Module):
             fine_images, fine_K = finer(level)
             for b in retry:
                 frames = fine_images[b:b + 1]
-                feats = self.encode(frames.flatten(0, 1))  # (N, 64, H'/8, W'/8)
-                geometry.take_finer(b, match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True))
+                keys = None if frame_keys is None else frame_keys[b:b + 1]
+                feats = self._encode_once(frames[0], None if keys is None else keys[0], memo)  # (N, 64, H'/8, W'/8)
+                geometry.take_finer(b, match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True,
+                                                      frame_keys=keys, memo=memo))
         return geometry
+
+    def _encode_once(self, images: torch.Tensor, keys: Sequence[Hashable] | None, memo: FrameMemo | None
+                     ) -> torch.Tensor:
+        """:meth:`encode` of frames ``(M, 3, H, W)``; with a memo, only of those it does not hold at this size."""
+        if memo is None:
+            return self.encode(images)
+        size = tuple(images.shape[-2:])
+        missing = [j for j, k in enumerate(keys) if ("features", size, k) not in memo]
+        if missing:
+            feats = self.encode(images[missing])
+            for f, j in zip(feats, missing, strict=True):
+                memo(("features", size, keys[j]), lambda f=f: f)
+        return torch.stack([memo[("features", size, k)] for k in keys])
 
     def classical_poses(self, out: RayTokenOutput, K: torch.Tensor) -> torch.Tensor:
         """``T_world_from_cam`` ``(B, N, 4, 4)`` float64 from the predicted rays by the classical conversion

@@ -352,3 +352,39 @@ def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():
     assert agreed_rotation([]) is None
     assert agreed_rotation([(TRUST_INLIERS, R, True), (12, far, False)], alone=None) is None  # finer octaves: agreement only
     assert agreed_rotation([(TRUST_INLIERS, R, True), (12, near, False)], alone=None)[1] is R
+
+
+def test_a_sequences_memo_reuses_the_overlap_and_changes_no_solve(monkeypatch):
+    """Two half-overlapping windows of a walk: with the sequence's memo the second window's geometry is the one it
+    gets alone, bit for bit, while the pairs it shares with the first are matched only once; frames that left
+    the window leave the memo."""
+    import models.match_geometry as mg
+    from models.data.synthetic import SyntheticScene
+
+    scene = SyntheticScene(10003, 256, 12, "trajectory")
+    net = CameraRayTokenNet(get_preset("small")).eval()
+
+    def tensors(ids):
+        w = scene.window(ids)
+        x = torch.from_numpy(np.stack(w.images)).permute(0, 3, 1, 2).float()[None] / 255
+        return x, torch.from_numpy(np.broadcast_to(w.K, (len(ids), 3, 3)).copy())[None]
+
+    calls = []
+    real = mg.mutual_matches
+    monkeypatch.setattr(mg, "mutual_matches", lambda *a: calls.append(1) or real(*a))
+    first, second = [0, 2, 4, 6], [4, 6, 8, 10]
+    alone = net.solve_geometry(*tensors(second))
+    n_alone = len(calls)
+    memo = mg.FrameMemo()
+    net.solve_geometry(*tensors(first), frame_keys=[first], memo=memo)
+    assert ("matches", (32, 32), 0, 2) in memo and ("matches", (32, 32), 4, 6) in memo
+    memo.keep(second)
+    assert ("matches", (32, 32), 0, 2) not in memo and ("pair", (32, 32), 2, 0) not in memo  # frames 0, 2 left
+    assert ("matches", (32, 32), 4, 6) in memo  # the pair both windows hold stays
+    calls.clear()
+    shared = net.solve_geometry(*tensors(second), frame_keys=[second], memo=memo)
+    assert len(calls) < n_alone  # measured 5 of 6
+    for name in ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component"):
+        torch.testing.assert_close(getattr(shared, name), getattr(alone, name), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="frame_keys and memo"):
+        net.solve_geometry(*tensors(second), frame_keys=[second])
