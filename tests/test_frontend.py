@@ -182,6 +182,25 @@ def test_bundle_adjustment_repairs_perturbed_window_poses(walk, tmp_path):
     assert r["median_reproj_after_px"] < 0.5 and r["median_reproj_after_px"] < 0.5 * r["median_reproj_before_px"]
 
 
+def test_the_context_pass_holds_the_scale_over_a_longer_baseline(walk, tmp_path):
+    """Each window adjusted again with the 8 refined frames before it as constants: the chain's scale rests on
+    landmarks seen over 16 frames, not 8, and the trajectory drifts less."""
+    from vo.frontend.bundle import BundleAdjustedEstimator, BundleConfig
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    runs = {}
+    for n in (0, 8):
+        ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0), BundleConfig(context_frames=n))
+        runs[n] = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / str(n))
+        contexts = [w.get("context_frames", 0) for w in ba.windows]
+        assert contexts[:2] == [0, 4 * (n > 0)] and set(contexts[2:]) == {n}  # window 2 has 4 frames before it
+    alone, context = (runs[n].comparison.ate.percent_of_path for n in (0, 8))
+    assert context < 0.5 * alone, (alone, context)  # measured 0.94 → 0.29 %
+
+
 def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
     import json
     import sys

@@ -11,6 +11,13 @@ initial poses are brought onto them by a similarity first, so the new frames and
 the frames already adjusted, through the shared tracks, instead of from a per-window fit. The first window fixes
 its first pose and softly holds the last, which sets its scale.
 
+Context: a window on the chain is adjusted twice. The second pass starts from the first's poses and adds, as
+constants, the ``context_frames`` refined frames before the window, whose tracks give the landmarks a longer
+baseline than the window's own 8 frames (every frame is a keyframe for the network, and an 8-frame baseline
+left the adjustment's own floor at 0.49 % of new_tsukuba's path from ground-truth window poses). It starts from
+the first pass because the longer tracks gate a rough estimator's poses badly (the network's poses straight
+into the second pass: new_tsukuba 0.46 → 0.81 %, through the first pass: 0.30 %).
+
 Windows the estimator could not determine (``quality`` not OK) pass through untouched.
 """
 
@@ -25,7 +32,7 @@ import numpy as np
 
 from vo.frames import Frame
 from vo.frontend.tracks import KLTTracker, TrackerConfig
-from vo.geometry import se3_inverse, umeyama_alignment
+from vo.geometry import orthonormalised_pose, se3_inverse, umeyama_alignment
 from vo.odometry import WindowEstimate, WindowQuality
 
 log = logging.getLogger(__name__)
@@ -42,6 +49,7 @@ class BundleConfig:
     max_iterations: int = 8  # per pass
     relative_tolerance: float = 1e-4
     outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
+    context_frames: int = 8  # refined frames before a window held as constants in its second pass (0: none)
 
 
 def _X(k: int) -> int:
@@ -114,12 +122,25 @@ class BundleAdjustedEstimator:
         for f in frames:
             self.observe(f)
         est = self.inner.estimate(frames)
-        if self._own_tracker:
-            self.tracks.forget_before(frames[0].index)
+        if self._own_tracker:  # the context frames keep their tracks
+            self.tracks.forget_before(min([frames[0].index, *self._T_ref_from_cam]))
         if est.quality is not WindowQuality.OK:
             return est
         t0 = time.perf_counter()
+        ids = [f.index for f in frames]
         refined, stats = self._adjust(frames, np.asarray(est.T_win_from_cam, np.float64))
+        context = self._context(ids)
+        if refined is not None and context:
+            again, stats_ctx = self._adjust(frames, orthonormalised_pose(refined), context)
+            if again is not None:
+                # Before and after stay the first pass's (one problem, the estimator's poses against the adjusted
+                # ones); the second pass's error is over more observations, the context's too.
+                refined = again
+                stats.update(context_frames=float(len(context)), reproj_context_px=stats_ctx["reproj_after_px"],
+                             context_landmarks=stats_ctx["landmarks"])
+        if refined is not None:
+            refined = orthonormalised_pose(refined)
+            self._remember(ids, refined)
         stats["time_ms"] = 1000.0 * (time.perf_counter() - t0)
         if refined is not None:
             if est.landmarks is not None and len(est.landmarks.ids):
@@ -167,21 +188,36 @@ class BundleAdjustedEstimator:
             out[k] = self._T_ref_from_cam[ids[k]] if ids[k] in self._T_ref_from_cam else out[k]
         return out, fixed
 
-    def _adjust(self, frames: list[Frame], T_win: np.ndarray):
+    def _context(self, ids: list[int]) -> list[int]:
+        """The refined frames before a window on the chain (≥ 2 of its frames refined) whose tracks are kept."""
+        if sum(i in self._T_ref_from_cam for i in ids) < 2:
+            return []
+        before = [i for i in sorted(self._T_ref_from_cam) if i < ids[0] and i in self.tracks]
+        return before[-self.cfg.context_frames:] if self.cfg.context_frames > 0 else []
+
+    def _adjust(self, frames: list[Frame], T_win: np.ndarray, context: list[int] = ()):
+        """The window's poses ``(N, 4, 4)`` in the chain frame (None with too few landmarks) and its stats; the
+        ``context`` frames join it as constants (only while ≥ 2 of its own frames are held)."""
         c = self.cfg
         ids = [f.index for f in frames]
         K = frames[0].intrinsics.K
-        T_init, fixed = self._initial(ids, T_win)
+        T_win_init, fixed = self._initial(ids, T_win)
+        context = list(context) if len(fixed) >= 2 else []
+        n_ctx = len(context)
+        all_ids = context + ids  # graph index k: the context first, then the window
+        T_init = np.concatenate([np.array([self._T_ref_from_cam[i] for i in context]).reshape(-1, 4, 4), T_win_init])
+        fixed = list(range(n_ctx)) + [n_ctx + k for k in fixed]
         T_cam_from_ref = np.stack([se3_inverse(T) for T in T_init])
-        # Landmarks: tracks with ≥ min_views observations in the window.
+        # Landmarks: tracks with ≥ min_views observations, at least one in the window.
         per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
-        for k, i in enumerate(ids):
+        for k, i in enumerate(all_ids):
             tid, pts = self.tracks.observations(i)
             for t, p in zip(tid.tolist(), pts, strict=True):
                 views = per_track.setdefault(t, ([], []))
                 views[0].append(k)
                 views[1].append(p)
-        tracks = [(np.array(v), np.array(p)) for v, p in per_track.values() if len(v) >= c.min_views]
+        tracks = [(np.array(v), np.array(p)) for v, p in per_track.values()
+                  if len(v) >= c.min_views and v[-1] >= n_ctx]
         tracks.sort(key=lambda vp: -len(vp[0]))
         tracks = tracks[: c.max_landmarks]
         X, worst = triangulate_tracks(K, T_cam_from_ref, tracks)
@@ -198,7 +234,7 @@ class BundleAdjustedEstimator:
                                                gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        for k in range(len(ids)):
+        for k in range(len(all_ids)):
             values.insert(_X(k), gtsam.Pose3(T_init[k]))
         # Fixed frames as very tight priors: a hard constraint would force the slow QR elimination.
         tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
@@ -208,7 +244,7 @@ class BundleAdjustedEstimator:
             if not fixed:
                 fixed = [0]
                 graph.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), tight))
-            graph.add(gtsam.PriorFactorPose3(_X(len(ids) - 1), gtsam.Pose3(T_init[-1]),
+            graph.add(gtsam.PriorFactorPose3(_X(len(all_ids) - 1), gtsam.Pose3(T_init[-1]),
                                              gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.05] * 3])))
         priors = gtsam.NonlinearFactorGraph(graph)
         obs_all = []
@@ -220,14 +256,14 @@ class BundleAdjustedEstimator:
                 obs_all.append((k, j, p))
         obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]),
                np.array([o[2] for o in obs_all]))
-        before = _reprojection_rms(_reprojection_errors(values, obs, len(ids), K))
+        before = _reprojection_rms(_reprojection_errors(values, obs, len(all_ids), K))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(c.max_iterations)
         params.setRelativeErrorTol(c.relative_tolerance)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
             # Second pass without the observations the first left far off (tracks that slid along an edge).
-            e = _reprojection_errors(result, obs, len(ids), K)
+            e = _reprojection_errors(result, obs, len(all_ids), K)
             keep = e < c.outlier_px
             if (~keep).any() and keep.sum() >= 40:
                 graph2 = gtsam.NonlinearFactorGraph(priors)
@@ -236,7 +272,7 @@ class BundleAdjustedEstimator:
                     graph2.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
                 seen = np.unique(obs[1][keep])
                 values2 = gtsam.Values()
-                for k in range(len(ids)):
+                for k in range(len(all_ids)):
                     values2.insert(_X(k), result.atPose3(_X(k)))
                 for j in seen:
                     values2.insert(_L(int(j)), result.atPoint3(_L(int(j))))
@@ -245,18 +281,17 @@ class BundleAdjustedEstimator:
         except RuntimeError as err:  # an indeterminate system: keep the estimator's poses
             log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], err)
             stats.update(reproj_before_px=before, reproj_after_px=before)
-            self._remember(ids, T_init)
-            return T_init, stats
-        after = _reprojection_rms(_reprojection_errors(result, obs, len(ids), K))
+            return T_init[n_ctx:], stats
+        after = _reprojection_rms(_reprojection_errors(result, obs, len(all_ids), K))
         stats.update(reproj_before_px=before, reproj_after_px=after, outliers=float(len(obs_all) - len(obs[0])))
-        T_out = np.stack([result.atPose3(_X(k)).matrix() for k in range(len(ids))])
-        self._remember(ids, T_out)
+        T_out = np.stack([result.atPose3(_X(k)).matrix() for k in range(n_ctx, len(all_ids))])
         return T_out, stats
 
     def _remember(self, ids: list[int], T_ref_from_cam: np.ndarray) -> None:
         for i, T in zip(ids, T_ref_from_cam, strict=True):
             self._T_ref_from_cam.setdefault(i, T)  # frames already adjusted stay as they were (they were fixed)
-        for i in [i for i in self._T_ref_from_cam if i < ids[0]]:
+        before = sorted(i for i in self._T_ref_from_cam if i < ids[0])
+        for i in before[: max(len(before) - self.cfg.context_frames, 0)]:  # all but the next window's context
             del self._T_ref_from_cam[i]
 
     def summary(self) -> dict:
