@@ -198,7 +198,7 @@ def test_the_context_pass_holds_the_scale_over_a_longer_baseline(walk, tmp_path)
         contexts = [w.get("context_frames", 0) for w in ba.windows]
         assert contexts[:2] == [0, 4 * (n > 0)] and set(contexts[2:]) == {n}  # window 2 has 4 frames before it
     alone, context = (runs[n].comparison.ate.percent_of_path for n in (0, 8))
-    assert context < 0.5 * alone, (alone, context)  # measured 0.94 → 0.29 %
+    assert context < 0.5 * alone, (alone, context)  # measured 0.94 → 0.27 %
 
 
 def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):

@@ -16,7 +16,7 @@ torch.set_num_threads(1)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "bound"), [("new_tsukuba", 0.75), ("kitti_seq1", 0.25)])
+@pytest.mark.parametrize(("name", "bound"), [("new_tsukuba", 0.40), ("kitti_seq1", 0.11)])  # 0.317, 0.089 measured
 def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
     path = vo_data / name
     if not path.is_dir():

@@ -16,7 +16,7 @@ constants, the ``context_frames`` refined frames before the window, whose tracks
 baseline than the window's own 8 frames (every frame is a keyframe for the network, and an 8-frame baseline
 left the adjustment's own floor at 0.49 % of new_tsukuba's path from ground-truth window poses). It starts from
 the first pass because the longer tracks gate a rough estimator's poses badly (the network's poses straight
-into the second pass: new_tsukuba 0.46 → 0.81 %, through the first pass: 0.30 %).
+into the second pass: new_tsukuba 0.46 → 0.81 %, through the first pass: 0.32 %).
 
 Windows the estimator could not determine (``quality`` not OK) pass through untouched.
 """
@@ -218,7 +218,9 @@ class BundleAdjustedEstimator:
                 views[1].append(p)
         tracks = [(np.array(v), np.array(p)) for v, p in per_track.values()
                   if len(v) >= c.min_views and v[-1] >= n_ctx]
-        tracks.sort(key=lambda vp: -len(vp[0]))
+        # The longest in the window first: with the context, the longest overall would be the context's own, which
+        # hold the window less and pass on the context's errors (a walk: 0.33 → 0.63 %; window first: 0.28 %).
+        tracks.sort(key=lambda vp: (-int((vp[0] >= n_ctx).sum()), -len(vp[0])))
         tracks = tracks[: c.max_landmarks]
         X, worst = triangulate_tracks(K, T_cam_from_ref, tracks)
         good = np.flatnonzero(worst < c.max_init_error_px)
