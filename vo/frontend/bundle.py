@@ -136,7 +136,7 @@ class BundleAdjustedEstimator:
                 # Before and after stay the first pass's (one problem, the estimator's poses against the adjusted
                 # ones); the second pass's error is over more observations, the context's too.
                 refined = again
-                stats.update(context_frames=float(len(context)), reproj_context_px=stats_ctx["reproj_after_px"],
+                stats.update(context_frames=stats_ctx["context_frames"], reproj_context_px=stats_ctx["reproj_after_px"],
                              context_landmarks=stats_ctx["landmarks"])
         if refined is not None:
             refined = orthonormalised_pose(refined)
@@ -227,7 +227,7 @@ class BundleAdjustedEstimator:
         if len(good) < c.min_landmarks:  # rough initial poses (a network's): the better-fitting half instead
             finite = np.flatnonzero(np.isfinite(worst))
             good = finite[np.argsort(worst[finite])[: max(len(finite) // 2, min(len(finite), c.min_landmarks))]]
-        stats = {"landmarks": float(len(good)), "fixed_frames": float(len(fixed))}
+        stats = {"landmarks": float(len(good)), "fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx)}
         if len(good) < 20:
             stats.update(reproj_before_px=float("nan"), reproj_after_px=float("nan"))
             return None, stats
