@@ -54,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     be.add_argument("--translation-sigma-rel", type=float, default=0.05)
     be.add_argument("--huber", type=float, default=3.5, help="Huber threshold (0: no robust kernel)")
     be.add_argument("--sim3", action="store_true", help="Sim(3) pose graph: lets the optimiser absorb scale drift")
+    be.add_argument("--sequence-ba", action=argparse.BooleanOptionalAction, default=None,
+                    help="one bundle adjustment of the whole trajectory at the end, over every frame's KLT tracks "
+                         "(GTSAM; default: on for the network front-end, off otherwise)")
     out = p.add_argument_group("output")
     out.add_argument("--out", type=Path, default=None, help="output folder (default runs/<sequence>-<frontend>)")
     out.add_argument("--align", choices=["sim3", "se3", "scale", "none"], default="sim3",
@@ -121,7 +124,7 @@ def frontend_options(args: argparse.Namespace):
                            pose_source=args.pose_source, network_input=args.network_input, device=args.device,
                            render=not args.no_record,
                            features=args.features, geometry=args.geometry, max_features=args.max_features,
-                           refine=getattr(args, "refine", None))
+                           refine=getattr(args, "refine", None), sequence_ba=getattr(args, "sequence_ba", None))
 
 
 def build_estimator(args: argparse.Namespace):

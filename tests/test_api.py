@@ -55,9 +55,10 @@ def test_network_front_end_through_the_api(sequence, tmp_path):
     assert run.summary["refine"]["windows"] == run.summary["windows"]
     assert run.summary["refine"]["median_reproj_after_px"] < run.summary["refine"]["median_reproj_before_px"]
     assert np.isfinite(run.trajectory.T_world_from_cam).all() and run.comparison is not None
-    plain = run_vo(sequence, FrontendOptions("network", window=4, refine="none"), out_dir=tmp_path / "p",
-                   record=False)
-    assert plain.model_name == "small-head" and "refine" not in plain.summary
+    assert run.summary["sequence_ba"]["adjusted"] == 1 and run.summary["sequence_ba"]["frames"] == 20
+    plain = run_vo(sequence, FrontendOptions("network", window=4, refine="none", sequence_ba=False),
+                   out_dir=tmp_path / "p", record=False)
+    assert plain.model_name == "small-head" and "refine" not in plain.summary and "sequence_ba" not in plain.summary
 
 
 def test_only_the_network_front_end_refines_by_default():
@@ -65,6 +66,10 @@ def test_only_the_network_front_end_refines_by_default():
     assert FrontendOptions("opencv").refinement == FrontendOptions("oracle").refinement == "none"
     assert FrontendOptions("opencv", refine="ba").refinement == "ba"
     assert FrontendOptions("network", refine="none").refinement == "none"
+    assert FrontendOptions("network").sequence_adjustment and FrontendOptions("network", refine="none").sequence_adjustment
+    assert not FrontendOptions("opencv").sequence_adjustment and not FrontendOptions("oracle").sequence_adjustment
+    assert FrontendOptions("opencv", sequence_ba=True).sequence_adjustment
+    assert not FrontendOptions("network", sequence_ba=False).sequence_adjustment
 
 
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):

@@ -201,6 +201,62 @@ def test_the_context_pass_holds_the_scale_over_a_longer_baseline(walk, tmp_path)
     assert context < 0.5 * alone, (alone, context)  # measured 0.94 → 0.27 %
 
 
+def test_the_sequence_adjustment_ties_the_whole_walk_together(walk, tmp_path):
+    """One adjustment of the whole trajectory at the end, over the window adjuster's own tracks (kept for the
+    run, not tracked twice), in the pose graph's frame (first pose and scale kept), with fewer reprojection pixels
+    after than before. On this short 320×240 walk it does not beat the chain of window adjustments (0.27 → 0.32 %
+    measured: frame-to-frame KLT tracks drift over their length); on the real sequences it halves their error."""
+    from vo.frontend.bundle import BundleAdjustedEstimator, SequenceAdjuster
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    chain = run_sequence(open_sequence(tmp_path / "seq"), BundleAdjustedEstimator(_PerturbedGroundTruth(0)),
+                         tmp_path / "chain")
+    ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0))
+    adjuster = SequenceAdjuster(ba)
+    assert adjuster.tracker is None and adjuster.tracks is ba.tracks
+    run = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / "seq_ba", sequence_ba=adjuster)
+    assert all(i in ba.tracks for i in range(len(walk.images)))  # every frame's tracks kept to the end
+    before, after = chain.comparison.ate.percent_of_path, run.comparison.ate.percent_of_path
+    assert after < 0.45 and before < 0.45, (before, after)
+    s = run.summary["sequence_ba"]
+    assert s["adjusted"] == 1 and s["frames"] == len(walk.images) and s["landmarks"] > 500
+    assert s["reproj_after_px"] < s["reproj_before_px"] and s["reproj_after_px"] < 0.5
+    T0, T1 = chain.trajectory.T_world_from_cam, run.trajectory.T_world_from_cam
+    np.testing.assert_allclose(T1[0], T0[0], atol=1e-5)  # the gauge: the first pose held, and the scale
+    d0, d1 = (np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1) for T in (T0, T1))
+    assert abs(d1[np.argmax(d0)] - d0.max()) < 1e-4 * d0.max()
+    assert run.summary["time_s"]["sequence_ba"] == s["time_s"] > 0
+
+
+def test_the_sequence_adjustment_tracks_for_itself_and_gives_up_without_texture(walk, tmp_path):
+    """Beside a front-end without its own KLT tracks it tracks every frame itself and repairs the perturbed
+    windows; on textureless frames it finds no landmark and hands the trajectory back unchanged."""
+    from vo.frontend.bundle import SequenceAdjuster
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    noisy = run_sequence(open_sequence(tmp_path / "seq"), _PerturbedGroundTruth(0), tmp_path / "a")
+    adjuster = SequenceAdjuster(_PerturbedGroundTruth(0))
+    assert adjuster.tracker is not None
+    run = run_sequence(open_sequence(tmp_path / "seq"), _PerturbedGroundTruth(0), tmp_path / "b",
+                       sequence_ba=adjuster)
+    before, after = noisy.comparison.ate.percent_of_path, run.comparison.ate.percent_of_path
+    assert after < 0.6 * before, (before, after)  # 3.86 → 1.92 % measured
+
+    blank = SequenceAdjuster()
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    for f in _frames(np.full((6, 240, 320, 3), 128, np.uint8), K):
+        blank.observe(f)
+    T = np.stack([se3_from_Rt(np.eye(3), np.array([0.1 * k, 0, 0])) for k in range(6)])
+    np.testing.assert_array_equal(blank.adjust(np.arange(6), T), T)
+    assert blank.stats["adjusted"] == 0 and blank.stats["landmarks"] == 0
+
+
 def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
     import json
     import sys
@@ -226,6 +282,22 @@ def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
                                                               "Scalars:scalars")]
     assert len(before) == len(after) == summary["windows"]
     assert all(a <= b + 1e-9 for a, b in zip(after, before, strict=True))
+    assert "sequence_ba" not in summary  # the oracle's default: its windows as they are
+
+
+def test_sequence_ba_is_a_run_option_of_every_front_end(walk, tmp_path):
+    import json
+
+    from pipelines.cli import main as vo_main
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    assert vo_main(["run", str(tmp_path / "seq"), "--frontend", "opencv", "--sequence-ba", "--out",
+                    str(tmp_path / "o"), "--no-record", "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    s = summary["sequence_ba"]
+    assert s["adjusted"] == 1 and s["frames"] == len(walk.images) and s["reproj_after_px"] < s["reproj_before_px"]
+    assert summary["metrics"]["ate"]["percent_of_path"] < 1.0
 
 
 def test_window_on_a_single_wall_is_posed_right():

@@ -1,8 +1,8 @@
 """``vo run`` with the default (network) front-end on real sequences (``VO_DATA``): the trajectory's Sim(3) ATE.
 
-The bounds sit above the figures measured when the default was chosen (new_tsukuba 0.46 %, kitti_seq1 0.14 % of
-the path, with the local bundle adjustment; 1.24 % and 0.19 % without it) and at or under the project's targets,
-so a change that loses the window-to-window scale fails here.
+The bounds sit above the figures measured with the default (new_tsukuba 0.143 %, kitti_seq1 0.044 % of the path,
+with the window and sequence bundle adjustments; 0.317 % and 0.089 % without the sequence one) and under the
+classical front-end's figures, so a change that loses the sequence's scale fails here.
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ torch.set_num_threads(1)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "bound"), [("new_tsukuba", 0.40), ("kitti_seq1", 0.11)])  # 0.317, 0.089 measured
+@pytest.mark.parametrize(("name", "bound"), [("new_tsukuba", 0.20), ("kitti_seq1", 0.06)])  # 0.143, 0.044 measured
 def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
+    """Under the bound, and under the classical front-end's default run on the same sequence (0.229 and 0.083 %
+    measured)."""
     path = vo_data / name
     if not path.is_dir():
         pytest.skip(f"{path} not present")
@@ -26,6 +28,9 @@ def test_default_front_end_on_a_real_sequence(vo_data, tmp_path, name, bound):
     assert ate["alignment"] == "sim3" and ate["count"] == len(open_sequence(path))
     assert ate["percent_of_path"] < bound, ate["percent_of_path"]
     assert run.summary["refine"]["windows"] == run.summary["windows"]  # every window was adjusted
+    assert run.summary["sequence_ba"]["adjusted"] == 1
+    classical = run_vo(open_sequence(path), FrontendOptions("opencv"), out_dir=tmp_path / f"{name}-cv", record=False)
+    assert ate["percent_of_path"] < classical.summary["metrics"]["ate"]["percent_of_path"]
 
 
 def _real_window(vo_data, source: str, rows):

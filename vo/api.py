@@ -52,7 +52,8 @@ class FrontendOptions:
     of each frame, as the square views it was trained on | ``pad``: the whole frame padded to a square). Classical: ``features`` (``klt`` | ``orb`` |
     ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``. Any: ``refine``
     (``none`` | ``ba``: local bundle adjustment of each window; None: the front-end's default,
-    :attr:`default_refine`)."""
+    :attr:`default_refine`); ``sequence_ba`` (one bundle adjustment of the whole trajectory at the end; None:
+    :attr:`default_sequence_ba`)."""
 
     kind: Frontend | str = Frontend.NETWORK
     window: int | None = None
@@ -65,6 +66,7 @@ class FrontendOptions:
     geometry: str = "poselib"
     max_features: int = 2000
     refine: str | None = None
+    sequence_ba: bool | None = None
 
     def __post_init__(self):
         try:
@@ -89,6 +91,19 @@ class FrontendOptions:
     def refinement(self) -> str:
         """``refine``, or the front-end's default when it is None."""
         return self.default_refine if self.refine is None else self.refine
+
+    @property
+    def default_sequence_ba(self) -> bool:
+        """The network's trajectory gets one adjustment over the whole sequence at the end: its window
+        adjustments see 16 frames, the sequence's long tracks tie frames far apart (new_tsukuba 0.32 → 0.14 %,
+        kitti_seq1 0.089 → 0.044 % of the path). The classical front-end keeps its speed; the oracle its exact
+        windows. Either can ask for it."""
+        return self.kind is Frontend.NETWORK
+
+    @property
+    def sequence_adjustment(self) -> bool:
+        """``sequence_ba``, or the front-end's default when it is None."""
+        return self.default_sequence_ba if self.sequence_ba is None else bool(self.sequence_ba)
 
 
 def build_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
@@ -222,9 +237,14 @@ def run_vo(
                         spawn=spawn, enabled=record)
     mcap_writer = McapPoseWriter(mcap_partial) if mcap is not None else None
     ok = False
+    sequence_ba = None
+    if options.sequence_adjustment:
+        from vo.frontend.bundle import SequenceAdjuster
+
+        sequence_ba = SequenceAdjuster(estimator)
     try:
         result = run_sequence(reader, estimator, out_dir, odometry, recorder=recorder, mcap=mcap_writer,
-                              alignment=Alignment(alignment), progress=progress)
+                              alignment=Alignment(alignment), progress=progress, sequence_ba=sequence_ba)
         ok = True
     finally:
         recorder.close()

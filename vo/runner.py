@@ -7,6 +7,9 @@
 * ``summary.json``: frames, windows, window qualities, warnings, time per stage, frames/s, and ATE / RPE when
   ground truth exists (also moved into place).
 
+With a sequence adjustment the final files hold its poses; the partial files and the MCAP stream hold the pose
+graph's, as they left the sliding window.
+
 While the run goes, poses are appended to ``trajectory.partial.{tum,kitti}`` as they leave the sliding window, so
 an interrupted or failed run keeps them — and an earlier run's files in ``out_dir`` stay as they were.
 """
@@ -16,7 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -205,8 +208,11 @@ def run_sequence(
     mcap=None,
     alignment: Alignment = Alignment.SIM3,
     progress=None,
+    sequence_ba=None,
 ) -> RunResult:
-    """Run VO over ``reader`` with ``estimator``; outputs in ``out_dir`` (see the module docstring)."""
+    """Run VO over ``reader`` with ``estimator``; outputs in ``out_dir`` (see the module docstring).
+    ``sequence_ba``: a :class:`vo.frontend.bundle.SequenceAdjuster` that sees every frame and adjusts the pose
+    graph's trajectory once at the end."""
     out_dir = Path(out_dir)
     hooks = _RunHooks(reader, None, recorder, mcap)
     odo = VisualOdometry(estimator, config, on_window=hooks)
@@ -230,6 +236,8 @@ def run_sequence(
             decode_s += time.perf_counter() - t0
             hooks.remember(frame)
             odo.track(frame)
+            if sequence_ba is not None:
+                sequence_ba.observe(frame)
             if progress is not None:
                 progress.update(1)
         traj = odo.finish()
@@ -238,6 +246,8 @@ def run_sequence(
             for k in range(mcap.count, len(traj.frame_indices)):
                 mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
         hooks.output_s += time.perf_counter() - t0
+        if sequence_ba is not None:
+            traj = replace(traj, T_world_from_cam=sequence_ba.adjust(traj.frame_indices, traj.T_world_from_cam))
     except InputError as e:
         # Poses of a run where every window was held are no estimate at all: not kept.
         _keep_partial(writer, keep=odo.window_quality["held"] < odo.windows or not odo.windows)
@@ -292,6 +302,9 @@ def run_sequence(
     }
     if hasattr(estimator, "summary") and callable(estimator.summary):  # a refinement's before/after figures
         summary["refine"] = estimator.summary()
+    if sequence_ba is not None:
+        summary["sequence_ba"] = dict(sequence_ba.stats)
+        summary["time_s"]["sequence_ba"] = sequence_ba.stats.get("time_s", 0.0)
     if comparison is not None:
         summary["metrics"] = comparison.to_dict()
     # Final files last, each by an atomic rename: until here an earlier run's files are untouched.

@@ -19,19 +19,24 @@ the first pass because the longer tracks gate a rough estimator's poses badly (t
 into the second pass: new_tsukuba 0.46 → 0.81 %, through the first pass: 0.32 %).
 
 Windows the estimator could not determine (``quality`` not OK) pass through untouched.
+
+:class:`SequenceAdjuster` is the same adjustment once over the whole run at its end (``--sequence-ba``): every
+frame of the pose graph's trajectory, every track seen in ≥ ``min_views`` frames, the first pose fixed and the
+scale by its distance to the farthest frame. The windows' adjustments see 16 frames; over the whole sequence the
+long tracks tie frames 100 apart, which no window holds (new_tsukuba 0.32 → 0.14 % of the path).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
 
 from vo.frames import Frame
-from vo.frontend.tracks import KLTTracker, TrackerConfig
+from vo.frontend.tracks import KLTTracker, TrackerConfig, Tracks
 from vo.geometry import orthonormalised_pose, se3_inverse, umeyama_alignment
 from vo.odometry import WindowEstimate, WindowQuality
 
@@ -91,6 +96,79 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
     return X, worst
 
 
+_TIGHT = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+
+
+def tracks_of(tracks: Tracks, frame_ids: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every track seen in ``frame_ids``, as ``(views (m,) — places in frame_ids, pixels (m, 2))``."""
+    per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+    for k, i in enumerate(frame_ids):
+        tid, pts = tracks.observations(i)
+        for t, p in zip(tid.tolist(), pts, strict=True):
+            views = per_track.setdefault(t, ([], []))
+            views[0].append(k)
+            views[1].append(p)
+    return [(np.array(v), np.array(p).reshape(-1, 2)) for v, p in per_track.values()]
+
+
+def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]],
+                  priors: gtsam.NonlinearFactorGraph, cfg: BundleConfig) -> tuple[np.ndarray | None, dict]:
+    """Poses ``T_ref_from_cam`` ``(V, 4, 4)`` and landmarks adjusted from ``T_init`` over ``tracks`` (as
+    :func:`tracks_of`), with ``priors`` fixing the gauge. Landmarks are triangulated from the initial poses and kept
+    when they reproject within ``max_init_error_px`` (the better-fitting half when fewer than ``min_landmarks``
+    do); a second pass drops the observations the first left ``outlier_px`` off. Returns None for the poses with
+    fewer than 20 landmarks; raises ``RuntimeError`` (its ``stats`` attribute set) for an indeterminate system."""
+    c = cfg
+    V = len(T_init)
+    X, worst = triangulate_tracks(K, np.stack([se3_inverse(T) for T in T_init]), tracks)
+    good = np.flatnonzero(worst < c.max_init_error_px)
+    if len(good) < c.min_landmarks:  # rough initial poses (a network's): the better-fitting half instead
+        finite = np.flatnonzero(np.isfinite(worst))
+        good = finite[np.argsort(worst[finite])[: max(len(finite) // 2, min(len(finite), c.min_landmarks))]]
+    stats = {"landmarks": float(len(good))}
+    if len(good) < 20:
+        return None, {**stats, "reproj_before_px": float("nan"), "reproj_after_px": float("nan")}
+    cal = gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2])
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k),
+                                           gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
+    obs_all = [(k, j, p) for j in good for k, p in zip(tracks[j][0].tolist(), tracks[j][1], strict=True)]
+    obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]), np.array([o[2] for o in obs_all]))
+
+    def problem(keep: np.ndarray, poses, points) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        graph, values = gtsam.NonlinearFactorGraph(priors), gtsam.Values()
+        for m in np.flatnonzero(keep):
+            k, j, p = obs_all[m]
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
+        for k in range(V):
+            values.insert(_X(k), poses(k))
+        for j in np.unique(obs[1][keep]):
+            values.insert(_L(int(j)), points(int(j)))
+        return graph, values
+
+    graph, values = problem(np.ones(len(obs_all), bool), lambda k: gtsam.Pose3(T_init[k]),
+                            lambda j: gtsam.Point3(*X[j]))
+    before = _reprojection_rms(_reprojection_errors(values, obs, V, K))
+    stats["reproj_before_px"] = before
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(c.max_iterations)
+    params.setRelativeErrorTol(c.relative_tolerance)
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        # Second pass without the observations the first left far off (tracks that slid along an edge).
+        keep = _reprojection_errors(result, obs, V, K) < c.outlier_px
+        if (~keep).any() and keep.sum() >= 40:
+            graph, values = problem(keep, lambda k: result.atPose3(_X(k)),
+                                    lambda j: result.atPoint3(_L(j)))
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            obs = tuple(o[keep] for o in obs)
+    except RuntimeError as err:
+        err.stats = {**stats, "reproj_after_px": before}
+        raise
+    after = _reprojection_rms(_reprojection_errors(result, obs, V, K))
+    stats.update(reproj_after_px=after, outliers=float(len(obs_all) - len(obs[0])), observations=float(len(obs[0])))
+    return np.stack([result.atPose3(_X(k)).matrix() for k in range(V)]), stats
+
+
 class BundleAdjustedEstimator:
     """``inner``'s window poses refined by a local bundle adjustment (see the module docstring)."""
 
@@ -99,6 +177,7 @@ class BundleAdjustedEstimator:
         self.window_size = inner.window_size
         self.cfg = config or BundleConfig()
         self._own_tracker = getattr(inner, "tracks", None) is None
+        self.keep_tracks = False  # set by a SequenceAdjuster that shares the own tracker's tracks
         self.tracker = KLTTracker(TrackerConfig()) if self._own_tracker else None
         self.tracks = inner.tracks if not self._own_tracker else self.tracker.tracks
         self._last_index: int | None = None
@@ -122,7 +201,7 @@ class BundleAdjustedEstimator:
         for f in frames:
             self.observe(f)
         est = self.inner.estimate(frames)
-        if self._own_tracker:  # the context frames keep their tracks
+        if self._own_tracker and not self.keep_tracks:  # the context frames keep their tracks
             self.tracks.forget_before(min([frames[0].index, *self._T_ref_from_cam]))
         if est.quality is not WindowQuality.OK:
             return est
@@ -207,87 +286,29 @@ class BundleAdjustedEstimator:
         all_ids = context + ids  # graph index k: the context first, then the window
         T_init = np.concatenate([np.array([self._T_ref_from_cam[i] for i in context]).reshape(-1, 4, 4), T_win_init])
         fixed = list(range(n_ctx)) + [n_ctx + k for k in fixed]
-        T_cam_from_ref = np.stack([se3_inverse(T) for T in T_init])
         # Landmarks: tracks with ≥ min_views observations, at least one in the window.
-        per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
-        for k, i in enumerate(all_ids):
-            tid, pts = self.tracks.observations(i)
-            for t, p in zip(tid.tolist(), pts, strict=True):
-                views = per_track.setdefault(t, ([], []))
-                views[0].append(k)
-                views[1].append(p)
-        tracks = [(np.array(v), np.array(p)) for v, p in per_track.values()
-                  if len(v) >= c.min_views and v[-1] >= n_ctx]
+        tracks = [(v, p) for v, p in tracks_of(self.tracks, all_ids) if len(v) >= c.min_views and v[-1] >= n_ctx]
         # The longest in the window first: with the context, the longest overall would be the context's own, which
         # hold the window less and pass on the context's errors (a walk: 0.33 → 0.63 %; window first: 0.28 %).
         tracks.sort(key=lambda vp: (-int((vp[0] >= n_ctx).sum()), -len(vp[0])))
         tracks = tracks[: c.max_landmarks]
-        X, worst = triangulate_tracks(K, T_cam_from_ref, tracks)
-        good = np.flatnonzero(worst < c.max_init_error_px)
-        if len(good) < c.min_landmarks:  # rough initial poses (a network's): the better-fitting half instead
-            finite = np.flatnonzero(np.isfinite(worst))
-            good = finite[np.argsort(worst[finite])[: max(len(finite) // 2, min(len(finite), c.min_landmarks))]]
-        stats = {"landmarks": float(len(good)), "fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx)}
-        if len(good) < 20:
-            stats.update(reproj_before_px=float("nan"), reproj_after_px=float("nan"))
-            return None, stats
-        cal = gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2])
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        for k in range(len(all_ids)):
-            values.insert(_X(k), gtsam.Pose3(T_init[k]))
+        stats = {"fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx)}
+        priors = gtsam.NonlinearFactorGraph()
         # Fixed frames as very tight priors: a hard constraint would force the slow QR elimination.
-        tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
         for k in fixed:
-            graph.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_init[k]), tight))
+            priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_init[k]), _TIGHT))
         if len(fixed) < 2:  # a new chain: its first pose fixed, the last softly held (sets the scale)
             if not fixed:
-                fixed = [0]
-                graph.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), tight))
-            graph.add(gtsam.PriorFactorPose3(_X(len(all_ids) - 1), gtsam.Pose3(T_init[-1]),
-                                             gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.05] * 3])))
-        priors = gtsam.NonlinearFactorGraph(graph)
-        obs_all = []
-        for j in good:
-            views, px = tracks[j]
-            values.insert(_L(j), gtsam.Point3(*X[j]))
-            for k, p in zip(views.tolist(), px, strict=True):
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
-                obs_all.append((k, j, p))
-        obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]),
-               np.array([o[2] for o in obs_all]))
-        before = _reprojection_rms(_reprojection_errors(values, obs, len(all_ids), K))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(c.max_iterations)
-        params.setRelativeErrorTol(c.relative_tolerance)
+                priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), _TIGHT))
+            priors.add(gtsam.PriorFactorPose3(_X(len(all_ids) - 1), gtsam.Pose3(T_init[-1]),
+                                              gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.05] * 3])))
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-            # Second pass without the observations the first left far off (tracks that slid along an edge).
-            e = _reprojection_errors(result, obs, len(all_ids), K)
-            keep = e < c.outlier_px
-            if (~keep).any() and keep.sum() >= 40:
-                graph2 = gtsam.NonlinearFactorGraph(priors)
-                for m in np.flatnonzero(keep):
-                    k, j, p = obs_all[m]
-                    graph2.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
-                seen = np.unique(obs[1][keep])
-                values2 = gtsam.Values()
-                for k in range(len(all_ids)):
-                    values2.insert(_X(k), result.atPose3(_X(k)))
-                for j in seen:
-                    values2.insert(_L(int(j)), result.atPoint3(_L(int(j))))
-                result = gtsam.LevenbergMarquardtOptimizer(graph2, values2, params).optimize()
-                obs = tuple(o[keep] for o in obs)
+            T_out, solve = bundle_adjust(K, T_init, tracks, priors, c)
         except RuntimeError as err:  # an indeterminate system: keep the estimator's poses
             log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], err)
-            stats.update(reproj_before_px=before, reproj_after_px=before)
-            return T_init[n_ctx:], stats
-        after = _reprojection_rms(_reprojection_errors(result, obs, len(all_ids), K))
-        stats.update(reproj_before_px=before, reproj_after_px=after, outliers=float(len(obs_all) - len(obs[0])))
-        T_out = np.stack([result.atPose3(_X(k)).matrix() for k in range(n_ctx, len(all_ids))])
-        return T_out, stats
+            return T_init[n_ctx:], {**stats, **getattr(err, "stats", {})}
+        stats.update(solve)
+        return (None if T_out is None else T_out[n_ctx:]), stats
 
     def _remember(self, ids: list[int], T_ref_from_cam: np.ndarray) -> None:
         for i, T in zip(ids, T_ref_from_cam, strict=True):
@@ -303,6 +324,68 @@ class BundleAdjustedEstimator:
         keys = ("reproj_before_px", "reproj_after_px", "landmarks", "time_ms")
         med = {k: float(np.nanmedian([w[k] for w in self.windows])) for k in keys}
         return {"windows": len(self.windows), **{f"median_{k}": v for k, v in med.items()}}
+
+
+class SequenceAdjuster:
+    """One bundle adjustment of a whole run's trajectory at its end (see the module docstring).
+
+    The tracks are ``estimator``'s own KLT tracks when it is a :class:`BundleAdjustedEstimator` that tracks for
+    itself (they are then kept for the whole run instead of forgotten); otherwise the adjuster tracks every frame
+    it :meth:`observe` s with a KLT tracker of its own."""
+
+    def __init__(self, estimator=None, config: BundleConfig | None = None, max_iterations: int = 20):
+        self.cfg = config or BundleConfig()
+        self.max_iterations = max_iterations  # the whole sequence converges in 5–10 (new_tsukuba, kitti_seq1)
+        if isinstance(estimator, BundleAdjustedEstimator) and estimator._own_tracker:
+            estimator.keep_tracks = True
+            self.tracker, self.tracks = None, estimator.tracks
+        else:
+            self.tracker = KLTTracker(TrackerConfig())
+            self.tracks = self.tracker.tracks
+        self._last_index: int | None = None
+        self.K: np.ndarray | None = None
+        self.stats: dict[str, float] = {}
+
+    def observe(self, frame: Frame) -> None:
+        """Every frame of the run, in order (the intrinsics are the first frame's: one camera per run)."""
+        if self.K is None:
+            self.K = np.asarray(frame.intrinsics.K, np.float64)
+        if self.tracker is not None and (self._last_index is None or frame.index > self._last_index):
+            self.tracker.process(frame.index, frame.image)
+            self._last_index = frame.index
+
+    def adjust(self, frame_indices: np.ndarray, T_world_from_cam: np.ndarray) -> np.ndarray:
+        """The trajectory ``(M, 4, 4)`` of ``frame_indices`` adjusted over their tracks, in its own frame: the
+        first pose fixed, the distance to the farthest frame kept (the scale). Frames without tracks, too few
+        landmarks or an indeterminate system give the trajectory back unchanged (``stats["adjusted"]`` 0)."""
+        t0 = time.perf_counter()
+        ids = [int(i) for i in frame_indices]
+        T_init = np.asarray(T_world_from_cam, np.float64)
+        self.stats = {"frames": float(len(ids)), "adjusted": 0.0}
+        missing = [i for i in ids if i not in self.tracks]
+        if missing or len(ids) < 3 or self.K is None:
+            log.warning("sequence bundle adjustment skipped: %s", f"no tracks for frame {missing[0]}" if missing
+                        else "fewer than 3 frames" if len(ids) < 3 else "no frame observed")
+            return T_init
+        tracks = [(v, p) for v, p in tracks_of(self.tracks, ids) if len(v) >= self.cfg.min_views]
+        d = np.linalg.norm(T_init[:, :3, 3] - T_init[0, :3, 3], axis=1)
+        far = int(np.argmax(d))
+        priors = gtsam.NonlinearFactorGraph()
+        priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), _TIGHT))
+        if d[far] > 0:  # the scale alone, by one distance: a pose prior would also pull on the shape
+            priors.add(gtsam.RangeFactorPose3(_X(0), _X(far), float(d[far]),
+                                              gtsam.noiseModel.Isotropic.Sigma(1, 1e-6 * d[far])))
+        try:
+            T_out, stats = bundle_adjust(self.K, T_init, tracks, priors,
+                                         replace(self.cfg, max_iterations=self.max_iterations))
+        except RuntimeError as err:
+            log.warning("sequence bundle adjustment failed (%s); the pose graph's trajectory kept", err)
+            T_out, stats = None, getattr(err, "stats", {})
+        self.stats.update(stats, tracks=float(len(tracks)), time_s=time.perf_counter() - t0)
+        if T_out is None:
+            return T_init
+        self.stats["adjusted"] = 1.0
+        return orthonormalised_pose(T_out)
 
 
 def _reprojection_errors(values: gtsam.Values, obs: tuple[np.ndarray, np.ndarray, np.ndarray], n_views: int,
