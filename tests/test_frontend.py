@@ -286,18 +286,29 @@ def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
 
 
 def test_sequence_ba_is_a_run_option_of_every_front_end(walk, tmp_path):
+    """``--sequence-ba`` beside the classical front-end: its figures in summary.json and in the recording."""
     import json
+    import sys
 
     from pipelines.cli import main as vo_main
     from vo.synth import write_tum_layout
 
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from rrd_rows import read_rows, with_component
+
     write_tum_layout(walk, tmp_path / "seq")
+    rrd = tmp_path / "x.rrd"
     assert vo_main(["run", str(tmp_path / "seq"), "--frontend", "opencv", "--sequence-ba", "--out",
-                    str(tmp_path / "o"), "--no-record", "--no-progress"]) == 0
+                    str(tmp_path / "o"), "--save", str(rrd), "--no-progress"]) == 0
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     s = summary["sequence_ba"]
     assert s["adjusted"] == 1 and s["frames"] == len(walk.images) and s["reproj_after_px"] < s["reproj_before_px"]
     assert summary["metrics"]["ate"]["percent_of_path"] < 1.0
+    rows = read_rows(rrd)
+    for name in ("reproj_before_px", "reproj_after_px", "landmarks"):
+        logged = [r["Scalars:scalars"][0] for r in with_component(rows[f"/metrics/sequence_ba/{name}"],
+                                                                  "Scalars:scalars")]
+        assert logged == [s[name]], name
 
 
 def test_window_on_a_single_wall_is_posed_right():

@@ -261,6 +261,8 @@ def run_sequence(
     if recorder is not None and recorder.enabled:
         t0 = time.perf_counter()
         _record_final(recorder, traj, odo, reader.ground_truth)
+        if sequence_ba is not None:  # at the last frame: what the sequence adjustment changed
+            recorder.log_scalars({f"sequence_ba/{k}": v for k, v in sequence_ba.stats.items()})
         hooks.record_s += time.perf_counter() - t0
     total_s = time.perf_counter() - t_start
 
