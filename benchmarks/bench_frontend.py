@@ -1,15 +1,15 @@
 """Classical front-end configurations against the plain frame-to-frame VO, side by side in one run.
 
     .venv/bin/python benchmarks/bench_frontend.py [--data $VO_DATA] [--synth 1 2 3] [--repeats 3] \
-        [--configs klt klt/opencv orb sift xfeat klt+ba] [--baselines orb sift]
+        [--configs klt klt/opencv orb sift xfeat klt+ba klt+seq] [--baselines orb sift]
 
 Sequences: every sequence folder under ``--data`` (default ``$VO_DATA``) and synthetic hand-held walks with turns
 (``vo synth --scene trajectory``, 150 frames, 640×480, one per ``--synth`` seed, rendered into a temporary
 folder). For each sequence and repeat the baselines (features + essential matrix + recoverPose, unit steps:
 ``vo.frontend.baseline``) and the configurations (``vo run --frontend opencv``, no recording) run one after the
-other, so machine load hits all alike. A configuration is ``FEATURES[/GEOMETRY][+ba]`` (``klt/opencv+ba``:
-KLT tracks, OpenCV estimators, ``--refine ba``). Prints per sequence the median over the repeats of Sim(3) ATE
-(% of the path length) and frames/s end to end (decode included), and the ratio ATE / ATE of the SIFT
+other, so machine load hits all alike. A configuration is ``FEATURES[/GEOMETRY][+ba][+seq]``
+(``klt/opencv+ba+seq``: KLT tracks, OpenCV estimators, ``--refine ba``, ``--sequence-ba``). Prints per sequence
+the median over the repeats of Sim(3) ATE (% of the path length) and frames/s end to end (decode included), and the ratio ATE / ATE of the SIFT
 baseline.
 """
 
@@ -36,14 +36,14 @@ from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 
 def run_config(sequence: Path, config: str, out: Path) -> tuple[float, float, dict]:
     """(ATE % of path, frames/s, summary) of one ``vo run`` with configuration ``config``."""
-    features, _, refine = config.partition("+")
+    features, *stages = config.split("+")  # "klt/opencv+ba+seq": --geometry opencv --refine ba --sequence-ba
     features, _, geometry = features.partition("/")
     argv = ["run", str(sequence), "--frontend", "opencv", "--features", features, "--out", str(out),
             "--no-record", "--no-progress"]
     if geometry:
         argv += ["--geometry", geometry]
-    if refine:
-        argv += ["--refine", refine]
+    for stage in stages:
+        argv += ["--sequence-ba"] if stage == "seq" else ["--refine", stage]
     with contextlib.redirect_stdout(io.StringIO()):
         rc = vo_main(argv)
     if rc != 0:

@@ -28,7 +28,7 @@ from models.estimator import DEFAULT_CHECKPOINT
 from pipelines.cli import main as vo_main
 from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 
-STAGES = ("decode", "network", "keyframes", "graph", "output", "record")
+STAGES = ("decode", "network", "keyframes", "graph", "sequence_ba", "output", "record")
 
 
 def run_once(sequence: Path, frontend: str, out: Path, record: bool) -> dict:
@@ -57,7 +57,7 @@ def median_of(runs: list[dict]) -> dict:
         "fps_wall": med([frames / r["wall_s"] for r in runs]),
         "total_s": med([r["time_s"]["total"] for r in runs]),
         "wall_s": med([r["wall_s"] for r in runs]),
-        "stages_ms": {s: 1000.0 * med([r["time_s"][s] for r in runs]) / frames for s in STAGES},
+        "stages_ms": {s: 1000.0 * med([r["time_s"].get(s, 0.0) for r in runs]) / frames for s in STAGES},
         "rrd_mib": med([r["rrd_bytes"] for r in runs]) / 2**20,
         "ate": runs[0].get("metrics", {}).get("ate", {}).get("percent_of_path"),
     }

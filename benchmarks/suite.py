@@ -257,7 +257,7 @@ def bench_vo(settings: Settings, tmp: Path) -> dict:
     return out
 
 
-STAGES = ("decode", "network", "keyframes", "graph", "output")
+STAGES = ("decode", "network", "keyframes", "graph", "sequence_ba", "output")
 
 
 def _guarded(fn, *args) -> dict:
@@ -278,7 +278,7 @@ def _median_run(rs: list[dict]) -> dict:
         ates = [r.get("metrics", {}).get("ate", {}).get("percent_of_path") for r in ok]
         return {"ate": med(ates) if None not in ates else None, "fps": med(r["frames_per_s"] for r in ok),
                 "fps_wall": med(frames / r["wall_s"] for r in ok), "runs": len(ok),
-                "stages_ms": {s: 1000 * med(r["time_s"][s] for r in ok) / frames for s in STAGES},
+                "stages_ms": {s: 1000 * med(r["time_s"].get(s, 0.0) for r in ok) / frames for s in STAGES},
                 "rejected": med(r.get("windows_rejected", 0) for r in ok)}
     ates = [r["ate"] for r in ok]
     return {"ate": med(ates) if None not in ates else None, "fps": med(r["fps"] for r in ok), "runs": len(ok),
