@@ -231,6 +231,37 @@ def test_the_sequence_adjustment_ties_the_whole_walk_together(walk, tmp_path):
     assert run.summary["time_s"]["sequence_ba"] == s["time_s"] > 0
 
 
+def test_a_long_run_is_adjusted_in_overlapping_pieces(walk, tmp_path):
+    """Past ``max_frames`` the run is adjusted in pieces that share ``overlap`` frames, each holding the frames
+    the previous one adjusted, and the poses after a piece follow it: the same accuracy as one piece, no jump at
+    a seam."""
+    from vo.frontend.bundle import BundleAdjustedEstimator, SequenceAdjuster
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    assert SequenceAdjuster().pieces(600) == [(0, 300), (250, 550), (500, 600)]
+    assert SequenceAdjuster().pieces(300) == [(0, 300)]
+    with pytest.raises(ValueError, match="overlap"):
+        SequenceAdjuster(max_frames=10, overlap=10)
+    write_tum_layout(walk, tmp_path / "seq")
+    runs = {}
+    for name, kw in (("one", {}), ("pieces", {"max_frames": 30, "overlap": 10})):
+        ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0))
+        adjuster = SequenceAdjuster(ba, **kw)
+        runs[name] = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / name, sequence_ba=adjuster)
+    s = runs["pieces"].summary["sequence_ba"]
+    assert s["pieces"] == s["adjusted"] == 3 and runs["one"].summary["sequence_ba"]["pieces"] == 1
+    one, pieces = (runs[n].comparison.ate.percent_of_path for n in ("one", "pieces"))
+    assert pieces < 1.3 * one + 0.02, (one, pieces)
+    # From frame to frame the error against the aligned truth changes at a seam no more than elsewhere (the
+    # poses after a piece once followed a centres-only similarity, free in roll: a jump 9× the largest change
+    # elsewhere).
+    change = np.abs(np.diff(runs["pieces"].comparison.ate.errors))
+    seams = [29, 49]  # the last frame of a piece → the first frame only the next piece adjusted
+    assert change[seams].max() < 1.5 * np.delete(change, seams).max(), change[seams]
+
+
 def test_the_sequence_adjustment_tracks_for_itself_and_gives_up_without_texture(walk, tmp_path):
     """Beside a front-end without its own KLT tracks it tracks every frame itself and repairs the perturbed
     windows; on textureless frames it finds no landmark and hands the trajectory back unchanged."""

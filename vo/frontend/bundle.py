@@ -37,7 +37,7 @@ import numpy as np
 
 from vo.frames import Frame
 from vo.frontend.tracks import KLTTracker, TrackerConfig, Tracks
-from vo.geometry import orthonormalised_pose, se3_inverse, umeyama_alignment
+from vo.geometry import Sim3, orthonormalised_pose, se3_inverse, umeyama_alignment
 from vo.odometry import WindowEstimate, WindowQuality
 
 log = logging.getLogger(__name__)
@@ -331,11 +331,19 @@ class SequenceAdjuster:
 
     The tracks are ``estimator``'s own KLT tracks when it is a :class:`BundleAdjustedEstimator` that tracks for
     itself (they are then kept for the whole run instead of forgotten); otherwise the adjuster tracks every frame
-    it :meth:`observe` s with a KLT tracker of its own."""
+    it :meth:`observe` s with a KLT tracker of its own.
 
-    def __init__(self, estimator=None, config: BundleConfig | None = None, max_iterations: int = 20):
+    A run longer than ``max_frames`` is adjusted in pieces of ``max_frames`` that share ``overlap`` frames, each
+    piece holding the shared frames the previous one adjusted: eliminating a landmark seen in m frames costs a
+    dense (6m)² block, and 600 frames in one piece peaked at 4.4 GB."""
+
+    def __init__(self, estimator=None, config: BundleConfig | None = None, max_iterations: int = 20,
+                 max_frames: int = 300, overlap: int = 50):
+        if not 2 <= overlap < max_frames:
+            raise ValueError(f"overlap must be in [2, max_frames), got {overlap} with max_frames {max_frames}")
         self.cfg = config or BundleConfig()
         self.max_iterations = max_iterations  # the whole sequence converges in 5–10 (new_tsukuba, kitti_seq1)
+        self.max_frames, self.overlap = max_frames, overlap
         if isinstance(estimator, BundleAdjustedEstimator) and estimator._own_tracker:
             estimator.keep_tracks = True
             self.tracker, self.tracks = None, estimator.tracks
@@ -354,38 +362,79 @@ class SequenceAdjuster:
             self.tracker.process(frame.index, frame.image)
             self._last_index = frame.index
 
+    def pieces(self, n: int) -> list[tuple[int, int]]:
+        """``[start, end)`` of the pieces a run of ``n`` frames is adjusted in."""
+        step = self.max_frames - self.overlap
+        starts = [0] + list(range(step, max(n - self.overlap, step), step)) if n > self.max_frames else [0]
+        return [(a, min(a + self.max_frames, n)) for a in starts]
+
     def adjust(self, frame_indices: np.ndarray, T_world_from_cam: np.ndarray) -> np.ndarray:
         """The trajectory ``(M, 4, 4)`` of ``frame_indices`` adjusted over their tracks, in its own frame: the
-        first pose fixed, the distance to the farthest frame kept (the scale). Frames without tracks, too few
-        landmarks or an indeterminate system give the trajectory back unchanged (``stats["adjusted"]`` 0)."""
+        first pose fixed, the distance to the farthest frame of the first piece kept (the scale). Frames without
+        tracks, too few landmarks or an indeterminate system give the trajectory (or that piece) back unchanged
+        (``stats["adjusted"]``: the pieces adjusted)."""
         t0 = time.perf_counter()
         ids = [int(i) for i in frame_indices]
-        T_init = np.asarray(T_world_from_cam, np.float64)
+        T = np.array(T_world_from_cam, np.float64)
         self.stats = {"frames": float(len(ids)), "adjusted": 0.0}
         missing = [i for i in ids if i not in self.tracks]
         if missing or len(ids) < 3 or self.K is None:
             log.warning("sequence bundle adjustment skipped: %s", f"no tracks for frame {missing[0]}" if missing
                         else "fewer than 3 frames" if len(ids) < 3 else "no frame observed")
-            return T_init
-        tracks = [(v, p) for v, p in tracks_of(self.tracks, ids) if len(v) >= self.cfg.min_views]
-        d = np.linalg.norm(T_init[:, :3, 3] - T_init[0, :3, 3], axis=1)
-        far = int(np.argmax(d))
-        priors = gtsam.NonlinearFactorGraph()
-        priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), _TIGHT))
-        if d[far] > 0:  # the scale alone, by one distance: a pose prior would also pull on the shape
-            priors.add(gtsam.RangeFactorPose3(_X(0), _X(far), float(d[far]),
-                                              gtsam.noiseModel.Isotropic.Sigma(1, 1e-6 * d[far])))
-        try:
-            T_out, stats = bundle_adjust(self.K, T_init, tracks, priors,
-                                         replace(self.cfg, max_iterations=self.max_iterations))
-        except RuntimeError as err:
-            log.warning("sequence bundle adjustment failed (%s); the pose graph's trajectory kept", err)
-            T_out, stats = None, getattr(err, "stats", {})
-        self.stats.update(stats, tracks=float(len(tracks)), time_s=time.perf_counter() - t0)
-        if T_out is None:
-            return T_init
-        self.stats["adjusted"] = 1.0
-        return orthonormalised_pose(T_out)
+            return T
+        cfg = replace(self.cfg, max_iterations=self.max_iterations)
+        totals = dict.fromkeys(("landmarks", "observations", "outliers", "tracks"), 0.0)
+        sq = {"reproj_before_px": 0.0, "reproj_after_px": 0.0}
+        pieces = self.pieces(len(ids))
+        for a, b in pieces:
+            tracks = [(v, p) for v, p in tracks_of(self.tracks, ids[a:b]) if len(v) >= cfg.min_views]
+            priors = gtsam.NonlinearFactorGraph()
+            if a == 0:
+                d = np.linalg.norm(T[a:b, :3, 3] - T[a, :3, 3], axis=1)
+                far = int(np.argmax(d))
+                priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T[a]), _TIGHT))
+                if d[far] > 0:  # the scale alone, by one distance: a pose prior would also pull on the shape
+                    priors.add(gtsam.RangeFactorPose3(_X(0), _X(far), float(d[far]),
+                                                      gtsam.noiseModel.Isotropic.Sigma(1, 1e-6 * d[far])))
+            else:  # the frames the previous piece adjusted hold gauge and scale
+                for k in range(self.overlap):
+                    priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T[a + k]), _TIGHT))
+            try:
+                T_out, stats = bundle_adjust(self.K, T[a:b], tracks, priors, cfg)
+            except RuntimeError as err:
+                log.warning("sequence bundle adjustment of frames %d…%d failed (%s); the pose graph's poses kept",
+                            ids[a], ids[b - 1], err)
+                continue
+            if T_out is None:
+                continue
+            T_out = orthonormalised_pose(T_out)
+            if b < len(ids):  # the frames after the piece follow its last frames (they start the next piece)
+                T[b:] = _follow(T[b - self.overlap:b], T_out[-self.overlap:]).apply_to_poses(T[b:])
+            T[a:b] = T_out
+            self.stats["adjusted"] += 1.0
+            totals["tracks"] += len(tracks)
+            for k in ("landmarks", "observations", "outliers"):
+                totals[k] += stats[k]
+            sq["reproj_before_px"] += (stats["observations"] + stats["outliers"]) * stats["reproj_before_px"] ** 2
+            sq["reproj_after_px"] += stats["observations"] * stats["reproj_after_px"] ** 2
+        self.stats.update(pieces=float(len(pieces)), **totals, time_s=time.perf_counter() - t0)
+        if totals["observations"]:  # RMS over every piece's observations (before: the outliers' too)
+            n = {"reproj_before_px": totals["observations"] + totals["outliers"],
+                 "reproj_after_px": totals["observations"]}
+            self.stats.update({k: float(np.sqrt(v / n[k])) for k, v in sq.items()})
+        return T
+
+
+def _follow(T_old: np.ndarray, T_new: np.ndarray) -> Sim3:
+    """The similarity taking poses ``T_old`` ``(n, 4, 4)`` onto ``T_new``: the last pose's rotation and centre, the
+    least-squares scale of the centres about it (centres along a road are nearly collinear, so a similarity fitted
+    to centres alone would leave the roll free)."""
+    R = T_new[-1, :3, :3] @ T_old[-1, :3, :3].T
+    tw = (T_old[:, :3, 3] - T_old[-1, :3, 3]) @ R.T
+    tr = T_new[:, :3, 3] - T_new[-1, :3, 3]
+    s = float((tw * tr).sum() / max((tw * tw).sum(), 1e-18))
+    s = s if s > 0 else 1.0
+    return Sim3(s, R, T_new[-1, :3, 3] - s * R @ T_old[-1, :3, 3])
 
 
 def _reprojection_errors(values: gtsam.Values, obs: tuple[np.ndarray, np.ndarray, np.ndarray], n_views: int,
