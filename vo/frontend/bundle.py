@@ -177,7 +177,7 @@ class BundleAdjustedEstimator:
         self.window_size = inner.window_size
         self.cfg = config or BundleConfig()
         self._own_tracker = getattr(inner, "tracks", None) is None
-        self.keep_tracks = False  # set by a SequenceAdjuster that shares the own tracker's tracks
+        self._keep_tracks = False  # a SequenceAdjuster shares the own tracker's tracks (share_tracks)
         self.tracker = KLTTracker(TrackerConfig()) if self._own_tracker else None
         self.tracks = inner.tracks if not self._own_tracker else self.tracker.tracks
         self._last_index: int | None = None
@@ -201,7 +201,7 @@ class BundleAdjustedEstimator:
         for f in frames:
             self.observe(f)
         est = self.inner.estimate(frames)
-        if self._own_tracker and not self.keep_tracks:  # the context frames keep their tracks
+        if self._own_tracker and not self._keep_tracks:  # the context frames keep their tracks
             self.tracks.forget_before(min([frames[0].index, *self._T_ref_from_cam]))
         if est.quality is not WindowQuality.OK:
             return est
@@ -235,6 +235,14 @@ class BundleAdjustedEstimator:
         est.timings = {**est.timings, "bundle": stats["time_ms"] / 1000.0}
         return est
 
+    def share_tracks(self) -> Tracks | None:
+        """The own KLT tracker's tracks, from now on kept for the whole run; None when the tracks are the wrapped
+        estimator's (it forgets them)."""
+        if not self._own_tracker:
+            return None
+        self._keep_tracks = True
+        return self.tracks
+
     def _initial(self, ids: list[int], T_win: np.ndarray) -> tuple[np.ndarray, list[int]]:
         """Window poses mapped into the chain frame, and the indices of the frames held fixed.
 
@@ -247,11 +255,7 @@ class BundleAdjustedEstimator:
         a = fixed[0] if fixed else 0
         T_a = self._T_ref_from_cam[ids[a]] if fixed else np.eye(4)
         if len(fixed) >= 2:
-            tw = np.stack([T_win[k, :3, 3] - T_win[a, :3, 3] for k in fixed[1:]])
-            tr = np.stack([self._T_ref_from_cam[ids[k]][:3, 3] - T_a[:3, 3] for k in fixed[1:]])
-            R = T_a[:3, :3] @ T_win[a, :3, :3].T
-            tw = tw @ R.T
-            s = float((tw * tr).sum() / max((tw * tw).sum(), 1e-18))
+            R, s = _rotation_and_scale(T_win[fixed], np.stack([self._T_ref_from_cam[ids[k]] for k in fixed]), 0)
             if not s > 0:
                 s, fixed = 1.0, fixed[:1]
         else:
@@ -344,12 +348,9 @@ class SequenceAdjuster:
         self.cfg = config or BundleConfig()
         self.max_iterations = max_iterations  # the whole sequence converges in 5–10 (new_tsukuba, kitti_seq1)
         self.max_frames, self.overlap = max_frames, overlap
-        if isinstance(estimator, BundleAdjustedEstimator) and estimator._own_tracker:
-            estimator.keep_tracks = True
-            self.tracker, self.tracks = None, estimator.tracks
-        else:
-            self.tracker = KLTTracker(TrackerConfig())
-            self.tracks = self.tracker.tracks
+        shared = estimator.share_tracks() if isinstance(estimator, BundleAdjustedEstimator) else None
+        self.tracker = KLTTracker(TrackerConfig()) if shared is None else None
+        self.tracks = shared if shared is not None else self.tracker.tracks
         self._last_index: int | None = None
         self.K: np.ndarray | None = None
         self.stats: dict[str, float] = {}
@@ -425,14 +426,22 @@ class SequenceAdjuster:
         return T
 
 
+def _rotation_and_scale(T_old: np.ndarray, T_new: np.ndarray, anchor: int) -> tuple[np.ndarray, float]:
+    """Rotation ``R`` and scale ``s`` of the similarity taking poses ``T_old`` ``(n, 4, 4)`` onto ``T_new`` about
+    frame ``anchor``: the anchor's rotation, and the least-squares scale of the other centres relative to it
+    (centres along a road are nearly collinear, so a similarity fitted to centres alone would leave the roll
+    free). ``s`` is not positive when the centres disagree in direction."""
+    R = T_new[anchor, :3, :3] @ T_old[anchor, :3, :3].T
+    rest = [k for k in range(len(T_old)) if k != anchor % len(T_old)]
+    tw = (T_old[rest, :3, 3] - T_old[anchor, :3, 3]) @ R.T
+    tr = T_new[rest, :3, 3] - T_new[anchor, :3, 3]
+    return R, float((tw * tr).sum() / max((tw * tw).sum(), 1e-18))
+
+
 def _follow(T_old: np.ndarray, T_new: np.ndarray) -> Sim3:
-    """The similarity taking poses ``T_old`` ``(n, 4, 4)`` onto ``T_new``: the last pose's rotation and centre, the
-    least-squares scale of the centres about it (centres along a road are nearly collinear, so a similarity fitted
-    to centres alone would leave the roll free)."""
-    R = T_new[-1, :3, :3] @ T_old[-1, :3, :3].T
-    tw = (T_old[:, :3, 3] - T_old[-1, :3, 3]) @ R.T
-    tr = T_new[:, :3, 3] - T_new[-1, :3, 3]
-    s = float((tw * tr).sum() / max((tw * tw).sum(), 1e-18))
+    """The similarity taking poses ``T_old`` ``(n, 4, 4)`` onto ``T_new`` about the last of them (scale 1 when
+    the centres disagree)."""
+    R, s = _rotation_and_scale(T_old, T_new, -1)
     s = s if s > 0 else 1.0
     return Sim3(s, R, T_new[-1, :3, 3] - s * R @ T_old[-1, :3, 3])
 
