@@ -187,23 +187,24 @@ class CameraRayTokenNet(nn.Module):
 
     def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
                        finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
-                       frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None
-                       ) -> MatchGeometry:
+                       frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None,
+                       octaves: int = FINER_OCTAVES) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
         with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
 
         ``finer(level)`` gives the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels,
         ``models.match_geometry``), ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only while a
         window has frames that are not strong (:attr:`MatchGeometry.trusted`: unsolved, or solved on few inliers,
-        as a wide baseline has few matches between 8×8 cells), up to ``FINER_OCTAVES``. Such a window is solved
-        again on them, its weak frames kept only where a second solve agrees (``confirm_weak``), and that solve is
-        taken when it determines more frames (or all), more of them strong (:meth:`MatchGeometry.take_finer`):
-        more cells give a chance solution more inliers. ``frame_keys`` and ``memo`` (:class:`FrameMemo`) keep the
-        finer frames' descriptors and every pair's matches and solve for the next windows of a sequence."""
+        as a wide baseline has few matches between 8×8 cells), for up to ``octaves`` levels (0: never). Such a
+        window is solved again on them, its weak frames kept only where a second solve agrees (``confirm_weak``),
+        and that solve is taken when it determines more frames (or all), more of them strong
+        (:meth:`MatchGeometry.take_finer`): more cells give a chance solution more inliers. ``frame_keys`` and
+        ``memo`` (:class:`FrameMemo`) keep the finer frames' descriptors and every pair's matches and solve for
+        the next windows of a sequence."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K, frame_keys=frame_keys, memo=memo)
-        for level in range(1, FINER_OCTAVES + 1 if finer is not None else 1):
+        for level in range(1, octaves + 1 if finer is not None else 1):
             retry = torch.nonzero(geometry.trusted.sum(dim=1) < N).flatten().tolist()
             if not retry:
                 break

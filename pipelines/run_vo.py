@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--refine", choices=["none", "ba"], default=None,
                     help="ba: local bundle adjustment of each window (GTSAM), any front-end's poses as initial "
                          "values (default: ba for the network front-end, none otherwise)")
+    fe.add_argument("--finer-octaves", type=int, choices=[0, 1, 2], default=None,
+                    help="network front-end: how many octaves finer (4× the pixels each) a window with weak frames "
+                         "is solved again (default: 0 under --refine ba, 2 otherwise)")
     fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
     fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
                     help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
@@ -124,7 +127,8 @@ def frontend_options(args: argparse.Namespace):
                            pose_source=args.pose_source, network_input=args.network_input, device=args.device,
                            render=not args.no_record,
                            features=args.features, geometry=args.geometry, max_features=args.max_features,
-                           refine=getattr(args, "refine", None), sequence_ba=getattr(args, "sequence_ba", None))
+                           refine=getattr(args, "refine", None), sequence_ba=getattr(args, "sequence_ba", None),
+                           finer_octaves=getattr(args, "finer_octaves", None))
 
 
 def build_estimator(args: argparse.Namespace):

@@ -70,6 +70,10 @@ def test_only_the_network_front_end_refines_by_default():
     assert not FrontendOptions("opencv").sequence_adjustment and not FrontendOptions("oracle").sequence_adjustment
     assert FrontendOptions("opencv", sequence_ba=True).sequence_adjustment
     assert not FrontendOptions("network", sequence_ba=False).sequence_adjustment
+    assert FrontendOptions("network").octaves == 0 and FrontendOptions("network", refine="none").octaves == 2
+    assert FrontendOptions("network", finer_octaves=1).octaves == 1
+    with pytest.raises(ConfigError, match="finer_octaves must be ≥ 0, got -1"):
+        FrontendOptions("network", finer_octaves=-1)
 
 
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):

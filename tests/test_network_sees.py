@@ -214,3 +214,34 @@ def test_a_frame_the_match_geometry_cannot_solve_is_marked_unreliable(estimator)
     assert est.reliable.tolist() == [True] * 5 + [False] + [True] * 2
     assert est.warnings == ["window at frame 0: the match geometry did not solve frames 5; their poses are the "
                             "rays' and their edges are weakened"]
+
+
+@pytest.mark.parametrize("octaves", [0, 1, 2])
+def test_a_window_with_an_unsolved_frame_is_solved_again_finer_as_often_as_asked(estimator, monkeypatch, octaves):
+    """``finer_octaves``: the stranger frame stays unsolved at every octave, so the window is solved again at each
+    of them up to the limit, and never with 0 (the `vo run` default under the window adjustment); the walk's own
+    frames stay determined either way."""
+    import dataclasses
+
+    frames = _walk_frames(3)
+    frames[5] = dataclasses.replace(frames[5], image=_walk_frames(40, n=1)[0].image)
+    model = estimator.model
+    levels: list[tuple[int, tuple[int, ...]]] = []
+    solve = model.solve_geometry
+
+    def spy(images, K, features=None, finer=None, **kwargs):
+        def finer_spy(level):
+            images, K = finer(level)
+            levels.append((level, tuple(images.shape[-2:])))
+            return images, K
+        return solve(images, K, features, finer_spy, **kwargs)
+
+    monkeypatch.setattr(model, "solve_geometry", spy)
+    est = NetworkWindowEstimator(model, finer_octaves=octaves).estimate(frames)
+    # The 320×240 frames at 256² pixels are 296×224 at their own aspect; each octave has 4× the pixels.
+    assert [lv for lv, _ in levels] == list(range(1, octaves + 1))
+    assert [h * w for _, (h, w) in levels] == pytest.approx([4 ** lv * 296 * 224 for lv in range(1, octaves + 1)],
+                                                            rel=0.05)
+    assert est.reliable.tolist() == [True] * 5 + [False] + [True] * 2
+    with pytest.raises(ValueError, match="finer_octaves must be ≥ 0"):
+        NetworkWindowEstimator(model, finer_octaves=-1)

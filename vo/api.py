@@ -50,7 +50,9 @@ class FrontendOptions:
     8). Network: ``checkpoint`` (default the shipped one), ``pose_source`` (``head`` | ``classical``),
     ``device``, ``render`` (render-head views for the recording), ``network_input`` (``crop``: the centred square
     of each frame, as the square views it was trained on | ``pad``: the whole frame padded to a square). Classical: ``features`` (``klt`` | ``orb`` |
-    ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``. Any: ``refine``
+    ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``; ``finer_octaves``
+    (network: how many octaves finer a window with weak frames is solved again; None:
+    :attr:`default_finer_octaves`). Any: ``refine``
     (``none`` | ``ba``: local bundle adjustment of each window; None: the front-end's default,
     :attr:`default_refine`); ``sequence_ba`` (one bundle adjustment of the whole trajectory at the end; None:
     :attr:`default_sequence_ba`)."""
@@ -67,6 +69,7 @@ class FrontendOptions:
     max_features: int = 2000
     refine: str | None = None
     sequence_ba: bool | None = None
+    finer_octaves: int | None = None
 
     def __post_init__(self):
         try:
@@ -74,6 +77,8 @@ class FrontendOptions:
         except ValueError:
             raise ConfigError(f"unknown front-end {self.kind!r} (choose from "
                               f"{', '.join(f.value for f in Frontend)})") from None
+        if self.finer_octaves is not None and self.finer_octaves < 0:
+            raise ConfigError(f"finer_octaves must be ≥ 0, got {self.finer_octaves}")
 
     @property
     def default_keyframes(self) -> KeyframePolicy:
@@ -91,6 +96,21 @@ class FrontendOptions:
     def refinement(self) -> str:
         """``refine``, or the front-end's default when it is None."""
         return self.default_refine if self.refine is None else self.refine
+
+    @property
+    def default_finer_octaves(self) -> int:
+        """Under the window adjustment the network's windows are solved at one octave: the adjustment places a
+        weak far frame on its tracks, and the finer solves cost kitti_seq1 3× and ngp_fox 5× in time for no gain
+        in ATE (0.044 → 0.044 %, 7.82 → 7.79 %). Without it, weak windows are solved again up to the model's
+        finer octaves (with ``refine`` none: kitti_seq1 0.069 → 0.062 %, ngp_fox 7.62 → 7.65 %)."""
+        from models.match_geometry import FINER_OCTAVES
+
+        return 0 if self.refinement == "ba" else FINER_OCTAVES
+
+    @property
+    def octaves(self) -> int:
+        """``finer_octaves``, or the front-end's default when it is None."""
+        return self.default_finer_octaves if self.finer_octaves is None else int(self.finer_octaves)
 
     @property
     def default_sequence_ba(self) -> bool:
@@ -144,7 +164,8 @@ def _window_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
     except ValueError:
         raise ConfigError(f"network_input must be 'crop' or 'pad', got {options.network_input!r}") from None
     est = NetworkWindowEstimator(model, options.window, PoseSource(options.pose_source), mode=mode,
-                                 device=options.device, render_every=8 if options.render else 0)
+                                 device=options.device, render_every=8 if options.render else 0,
+                                 finer_octaves=options.octaves)
     return est, f"{path.stem}-{options.pose_source}"
 
 

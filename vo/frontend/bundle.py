@@ -133,16 +133,20 @@ def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarr
                                            gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
     obs_all = [(k, j, p) for j in good for k, p in zip(tracks[j][0].tolist(), tracks[j][1], strict=True)]
     obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]), np.array([o[2] for o in obs_all]))
+    # The factors are built once for both passes, with the keys computed once: building them is most of the
+    # Python time of an adjustment.
+    x_key = [_X(k) for k in range(V)]
+    l_key = {int(j): _L(int(j)) for j in good}
+    factors = [gtsam.GenericProjectionFactorCal3_S2(p, noise, x_key[k], l_key[j], cal) for k, j, p in obs_all]
 
     def problem(keep: np.ndarray, poses, points) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph, values = gtsam.NonlinearFactorGraph(priors), gtsam.Values()
         for m in np.flatnonzero(keep):
-            k, j, p = obs_all[m]
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), noise, _X(k), _L(j), cal))
+            graph.add(factors[m])
         for k in range(V):
-            values.insert(_X(k), poses(k))
+            values.insert(x_key[k], poses(k))
         for j in np.unique(obs[1][keep]):
-            values.insert(_L(int(j)), points(int(j)))
+            values.insert(l_key[int(j)], points(int(j)))
         return graph, values
 
     graph, values = problem(np.ones(len(obs_all), bool), lambda k: gtsam.Pose3(T_init[k]),
