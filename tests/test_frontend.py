@@ -288,6 +288,45 @@ def test_the_sequence_adjustment_tracks_for_itself_and_gives_up_without_texture(
     assert blank.stats["adjusted"] == 0 and blank.stats["landmarks"] == 0
 
 
+def test_frames_the_gate_leaves_bare_keep_their_best_tracks():
+    """Two frames of a 12-frame chain 4° off: every track through them reprojects beyond the 3 px gate, so the
+    gate alone leaves them without a landmark and the adjustment cannot move them (they stay 4.1° off; the
+    classical front-end's 300-frame walk through the sequence adjustment: 0.27 → 6.1 % of the path). Each frame
+    keeps its best-fitting tracks up to ``min_frame_landmarks``, and the two come back (measured 0.34° and 0.29°,
+    1.4 and 1.2 cm; tracks of 4 views at 4–6 m and 0.2 px of noise)."""
+    import gtsam
+
+    from vo.frontend.bundle import _TIGHT, _X, BundleConfig, bundle_adjust
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    V = 12
+    T_true = np.stack([se3_from_Rt(so3_exp(np.array([0, 0.01 * k, 0])), np.array([0.1 * k, 0, 0]))
+                       for k in range(V)])
+    tracks = []
+    for s in range(V - 3):  # 60 points seen by frames s … s+3
+        for x in rng.uniform([-1.5, -1, 4], [2.5, 1, 6], (60, 3)):
+            views = np.arange(s, s + 4)
+            p = np.stack([K @ (se3_inverse(T_true[k])[:3] @ np.append(x, 1.0)) for k in views])
+            tracks.append((views, p[:, :2] / p[:, 2:] + rng.normal(0, 0.2, (4, 2))))
+    T_init = T_true.copy()
+    for k in (5, 6):
+        T_init[k, :3, :3] = T_init[k, :3, :3] @ so3_exp(np.radians([0, 4.0, 1.0]))
+    priors = gtsam.NonlinearFactorGraph()
+    for k in (0, V - 1):
+        priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_true[k]), _TIGHT))
+
+    def errors(per_frame: int):
+        T, stats = bundle_adjust(K, T_init, tracks, priors, BundleConfig(min_frame_landmarks=per_frame))
+        return ([geodesic_angle_deg(T[k, :3, :3], T_true[k, :3, :3]) for k in (5, 6)],
+                [np.linalg.norm(T[k, :3, 3] - T_true[k, :3, 3]) for k in (5, 6)], stats["landmarks"])
+
+    rot, pos, landmarks = errors(20)
+    assert max(rot) < 0.6 and max(pos) < 0.03 and landmarks == 240 + 20, (rot, pos, landmarks)
+    rot, _, landmarks = errors(0)  # the gate alone: 240 landmarks, none in frames 5 and 6
+    assert min(rot) > 4.0 and landmarks == 240, (rot, landmarks)
+
+
 def test_refine_ba_with_any_front_end_records_before_and_after(walk, tmp_path):
     import json
     import sys

@@ -51,6 +51,7 @@ class BundleConfig:
     max_landmarks: int = 300  # the longest tracks
     max_init_error_px: float = 3.0
     min_landmarks: int = 50  # triangulated landmarks reprojecting worse than this are left out
+    min_frame_landmarks: int = 20  # a frame the gate leaves fewer takes its best-fitting tracks up to this many
     max_iterations: int = 8  # per pass
     relative_tolerance: float = 1e-4
     outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
@@ -116,7 +117,8 @@ def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarr
     """Poses ``T_ref_from_cam`` ``(V, 4, 4)`` and landmarks adjusted from ``T_init`` over ``tracks`` (as
     :func:`tracks_of`), with ``priors`` fixing the gauge. Landmarks are triangulated from the initial poses and kept
     when they reproject within ``max_init_error_px`` (the better-fitting half when fewer than ``min_landmarks``
-    do); a second pass drops the observations the first left ``outlier_px`` off. Returns None for the poses with
+    do), and a frame left with fewer than ``min_frame_landmarks`` takes its best-fitting other tracks
+    (:func:`_covering`); a second pass drops the observations the first left ``outlier_px`` off. Returns None for the poses with
     fewer than 20 landmarks; raises ``RuntimeError`` (its ``stats`` attribute set) for an indeterminate system."""
     c = cfg
     V = len(T_init)
@@ -125,6 +127,7 @@ def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarr
     if len(good) < c.min_landmarks:  # rough initial poses (a network's): the better-fitting half instead
         finite = np.flatnonzero(np.isfinite(worst))
         good = finite[np.argsort(worst[finite])[: max(len(finite) // 2, min(len(finite), c.min_landmarks))]]
+    good = _covering(tracks, worst, good, V, c.min_frame_landmarks)
     stats = {"landmarks": float(len(good))}
     if len(good) < 20:
         return None, {**stats, "reproj_before_px": float("nan"), "reproj_after_px": float("nan")}
@@ -448,6 +451,29 @@ def _follow(T_old: np.ndarray, T_new: np.ndarray) -> Sim3:
     R, s = _rotation_and_scale(T_old, T_new, -1)
     s = s if s > 0 else 1.0
     return Sim3(s, R, T_new[-1, :3, 3] - s * R @ T_old[-1, :3, 3])
+
+
+def _covering(tracks: list[tuple[np.ndarray, np.ndarray]], worst: np.ndarray, good: np.ndarray, n_views: int,
+              per_view: int) -> np.ndarray:
+    """``good`` (landmark indices) with, for every view it leaves fewer than ``per_view`` landmarks, the view's
+    best-fitting other tracks (by ``worst`` error, finite ones only) until it has them. A trajectory that is right
+    over the whole run but a few pixels off along its long tracks (the classical front-end's frames between
+    keyframes: 5–10 px) would otherwise leave frames without a landmark, free to go anywhere in the adjustment."""
+    count = np.zeros(n_views, np.int64)
+    for j in good:
+        count[tracks[j][0]] += 1
+    if count.min() >= per_view:
+        return good
+    taken = set(good.tolist())
+    extra = []
+    for j in np.argsort(worst, kind="stable"):
+        if not np.isfinite(worst[j]):
+            break
+        views = tracks[j][0]
+        if int(j) not in taken and (count[views] < per_view).any():
+            extra.append(int(j))
+            count[views] += 1
+    return np.concatenate([good, np.array(extra, np.int64)]) if extra else good
 
 
 def _reprojection_errors(values: gtsam.Values, obs: tuple[np.ndarray, np.ndarray, np.ndarray], n_views: int,
