@@ -369,6 +369,18 @@ def test_connect_to_absent_viewer_raises_output_error():
         Recorder(None, connect=url)
 
 
+EXPECTED = [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def _scalars(path: Path) -> list[float] | None:
+    """The values logged under ``/metrics/x`` in a recording, None while it cannot be read (being written)."""
+    try:
+        series = with_component(read_rows(path)["/metrics/x"], "Scalars:scalars")
+    except Exception:  # a partly written file raises whatever its reader raises
+        return None
+    return [r["Scalars:scalars"][0] for r in series]
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # `rerun --save` ends on SIGINT, footer-less
 def test_stream_to_live_viewer_and_file(tmp_path):
     """`rerun --save` is a real gRPC receiver: the recorder tees to it and to its own file."""
@@ -388,13 +400,18 @@ def test_stream_to_live_viewer_and_file(tmp_path):
             for k in range(5):
                 rec.set_index("frame", k)
                 rec.log_scalars({"x": float(k)})
-        time.sleep(0.3)
+        deadline = time.monotonic() + 30  # the receiver streams to its file: wait until all five are there
+        while _scalars(received) != EXPECTED and time.monotonic() < deadline:
+            time.sleep(0.2)
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(timeout=60)  # a hang guard: on a loaded machine the viewer took over 20 s to save and exit
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:  # it once ignored SIGINT for over 60 s in a full CI run; the file has it all
+            server.kill()
+            server.wait(timeout=20)
     for path in (received, own):
-        series = with_component(read_rows(path)["/metrics/x"], "Scalars:scalars")
-        assert [r["Scalars:scalars"][0] for r in series] == [0.0, 1.0, 2.0, 3.0, 4.0], path
+        assert _scalars(path) == EXPECTED, path
 
 
 # --------------------------------------------------------------------------------------------- crash safety
