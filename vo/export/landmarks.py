@@ -19,7 +19,7 @@ from vo.geometry import se3_inverse
 def triangulate_dlt(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """The point ``(3,)`` seen at pixels ``uv`` (O, 2) by cameras ``P`` (O, 3, 4) = K [R | t]_cam_from_world."""
     A = np.concatenate([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]])  # (2O, 4)
-    X = np.linalg.svd(A)[2][-1]
+    X = np.linalg.svd(A, full_matrices=False)[2][-1]
     return X[:3] / X[3]
 
 

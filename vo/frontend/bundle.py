@@ -85,7 +85,8 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
     A = np.zeros((L, 2 * int(m.max()), 4))
     A[track, 2 * slot] = px[:, :1] * Pv[:, 2] - Pv[:, 0]
     A[track, 2 * slot + 1] = px[:, 1:] * Pv[:, 2] - Pv[:, 1]
-    h = np.linalg.svd(A)[2][:, -1]  # (L, 4)
+    # Thin SVD: the full one also builds each landmark's (2m)² U, 14 of new_tsukuba's 19 s sequence adjustment.
+    h = np.linalg.svd(A, full_matrices=False)[2][:, -1]  # (L, 4)
     finite = np.abs(h[:, 3]) >= 1e-12
     X[finite] = h[finite, :3] / h[finite, 3:]
     x = np.einsum("mij,mj->mi", Pv, np.concatenate([X[track], np.ones((len(track), 1))], axis=1))  # (M, 3)
