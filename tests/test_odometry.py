@@ -143,6 +143,39 @@ def test_a_first_window_with_only_its_reference_determined_keeps_its_scale(synth
     assert np.linalg.norm(res.trajectory.T_world_from_cam[:8, :3, 3], axis=-1).max() == pytest.approx(1.0, rel=1e-3)
 
 
+class JumpEstimator(GroundTruthEstimator):
+    """The oracle blind across a capture jump after frame ``jump``: a window whose reference is before it leaves
+    the frames after it undetermined, their centres shrunk 100× towards the reference (as the rays' centres of
+    ngp_fox's jump frames were)."""
+
+    def __init__(self, jump: int):
+        super().__init__(8)
+        self.jump = jump
+
+    def estimate(self, frames):
+        est = super().estimate(frames)
+        ids = np.array([f.index for f in frames])
+        if ids[0] <= self.jump:
+            blind = ids > self.jump
+            T = est.T_win_from_cam
+            T[blind, :3, 3] = T[0, :3, 3] + 0.01 * (T[blind, :3, 3] - T[0, :3, 3])
+            est.reliable = ~blind
+        return est
+
+
+def test_a_window_after_a_jump_continues_the_scale_of_the_steps_before(synthetic_sequence, tmp_path):
+    """The first window past the jump shares only undetermined frames with the estimate: its scale follows the
+    steps before (fitted to the undetermined frames, every step after the jump came out about 100× short)."""
+    root, seq = synthetic_sequence
+    res = run_sequence(open_sequence(root), JumpEstimator(17), tmp_path)
+    steps = np.linalg.norm(np.diff(res.trajectory.T_world_from_cam[:, :3, 3], axis=0), axis=-1)
+    steps_gt = np.linalg.norm(np.diff(gt_of(seq)[:, :3, 3], axis=0), axis=-1)
+    ratio = steps / steps_gt  # (47,): step k is frame k → k + 1
+    before, after = np.median(ratio[:16]), np.median(ratio[24:])
+    assert 0.5 < after / before < 2.0, (before, after)
+    assert any("scale continued" in w for w in res.summary["warnings"])
+
+
 def test_crash_keeps_every_pose_written_so_far(synthetic_sequence, tmp_path):
     root, seq = synthetic_sequence
     with pytest.raises(RuntimeError, match="crashed"):

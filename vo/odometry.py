@@ -322,7 +322,8 @@ class VisualOdometry:
             # The scale rests on the overlap frames this window and an earlier one determined, when at least two
             # are (else on all of the overlap).
             trusted = [k for k in overlap if reliable[k] and ids[k] in self._determined]
-            scale = self._window_scale(T_win, ids, trusted if len(trusted) >= 2 else overlap)
+            scale = self._window_scale(T_win, ids, trusted) if len(trusted) >= 2 else \
+                self._continued_scale(T_win, ids, reliable) or self._window_scale(T_win, ids, overlap)
             T_win[:, :3, 3] *= scale
             a = overlap[0]
             T_anchor = self.estimate[ids[a]] @ se3_inverse(T_win[a])
@@ -406,6 +407,7 @@ class VisualOdometry:
             self.graph.add_prior(ids[0], np.eye(4))
         steps = np.linalg.norm(np.diff(T_win[:, :3, 3], axis=0), axis=-1)
         floor = self.cfg.translation_sigma_floor * max(float(steps.mean()), 1e-9)
+        sure = steps[reliable[:-1] & reliable[1:]]  # the steps between determined frames
         for a in range(len(ids)):
             for b in range(a + 1, len(ids)):
                 T_ab = relative_pose(T_win[a], T_win[b])
@@ -413,8 +415,21 @@ class VisualOdometry:
                 sig_t = max(sig_rel * length, floor)
                 weight = 1.0 if reliable[a] and reliable[b] else UNRELIABLE_SIGMA_FACTOR
                 self.graph.add_between(ids[a], ids[b], T_ab, weight * np.array([sig_rot] * 3 + [sig_t] * 3))
-        if steps.mean() > 0:
-            self._typical_step = float(steps.mean())
+        if len(sure) and sure.mean() > 0:
+            self._typical_step = float(sure.mean())
+
+    def _continued_scale(self, T_win: np.ndarray, ids: list[int], reliable: np.ndarray) -> float | None:
+        """The scale that gives the window's steps between determined frames the typical step of the windows
+        before, for a window whose overlap no estimator determined (a capture that jumps: its overlap's poses
+        are the rays' and their translations say nothing; fitted to them, ngp_fox's scale fell 300× after its
+        jump and stayed there). None when the window has no such step."""
+        steps = np.linalg.norm(np.diff(T_win[:, :3, 3], axis=0), axis=-1)[reliable[:-1] & reliable[1:]]
+        if not len(steps) or steps.mean() <= 1e-12 or self._typical_step <= 0:
+            return None
+        msg = f"window at frame {ids[0]}: no determined frames on the overlap; scale continued from the steps before"
+        log.warning(msg)
+        self.warnings.append(msg)
+        return self._typical_step / float(steps.mean())
 
     def _window_scale(self, T_win: np.ndarray, ids: list[int], overlap: list[int]) -> float:
         """Least-squares scale s of the window: s·t_win ≈ t_est for relative translations on the overlap."""
