@@ -23,19 +23,20 @@ solve by more than 3° (a solve can be ill-conditioned on a hundred inliers); wh
 direct solve, but other frames are registered through its located pose, which fits the 3-D reference points. Frames
 still without a pose (an orbit's far side, out of the reference's sight) are registered one by one through the
 frames that have one: a registered frame's cells triangulated against its best registered partner, tracked into the
-frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds this). A weak solve (under 80
-inliers) nothing registered is kept only when a second, independent solve (composed through a registered frame)
-agrees within 3°, or with at least 40 inliers (not at a finer octave, whose more cells give a chance solution more
-inliers): on wide baselines a few dozen inliers are often a wrong solution (kitti_seq1's evaluation windows had
-16–110° errors from 12–38 inliers). Frames the reference's side of the window cannot reach but that see each other
-(an orbit's far side, across a gap wider than the cells match) form a component of their own: seeded by its best
-pair (at least TRUST_INLIERS inliers) and grown by the same registration, it keeps its frames' mutual rotations,
-and the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames
-whose solve fails (or whose centre has no scale), components included, keep the classical conversion of the
-predicted rays for their centre (and, outside a component, for their rotation), and the estimator marks them
-unreliable. Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong,
-not the geometry. (A bundle adjustment of the whole window on these points was tried and dropped: new_tsukuba's
-Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
+frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds this, except at a finer
+octave). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent solve
+(composed through a registered frame) agrees within 3°, or with at least 40 inliers (not at a finer octave, whose
+more cells give a chance solution more inliers): on wide baselines a few dozen inliers are often a wrong solution
+(kitti_seq1's evaluation windows had 16–110° errors from 12–38 inliers). Frames the reference's side of the
+window cannot reach but that see each other (an orbit's far side, across a gap wider than the cells match) form a
+component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown by the same
+registration, it keeps its frames' mutual rotations, and the pose head places it against the reference by the
+predicted rays (:meth:`MatchGeometry.rotations`). Frames whose solve fails (or whose centre has no scale),
+components included, keep the classical conversion of the predicted rays for their centre (and, outside a
+component, for their rotation), and the estimator marks them unreliable. Everything runs in float64 on the CPU
+without gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of the
+whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the
+path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ WIDE_BASELINE = 0.5
 # Least ray angle of a point triangulated between two registered frames (the far-side registration).
 MIN_TRIANGULATION_DEG = 1.0
 # Inliers with which a weak solve is trusted without a second one agreeing (and may seed the registration when no
-# frame is well seen).
+# frame is well seen), at the first octave.
 TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
@@ -119,12 +120,15 @@ class MatchGeometry:
 
     def take_finer(self, b: int, fine: MatchGeometry) -> bool:
         """Window ``b``'s solve replaced by ``fine``, a one-window solve of the same frames at a finer octave, when
-        that determines more frames, or all of them, and more of them strong (:attr:`trusted`). Returns
+        that determines more frames, or all of them, and no fewer of them strong (:attr:`trusted`). Returns
         whether it was taken. (As many frames, not all, is not enough: on new_tsukuba's set (5, 61, 88, 43) a
-        512² solve of two frames, one more strong, would have kept the 1024² solve of all four from being taken.)"""
+        512² solve of two frames, one more strong, would have kept the 1024² solve of all four from being taken.
+        More strong frames was required until the finer octaves' weak frames had to be confirmed
+        (``confirm_weak``); it left a walk's 47.5° set (1, 8, 15), whole at 1024² on a registered frame of 26
+        inliers 0.3° off, to the rays, 46° off.)"""
         determined = int(fine.determined.sum())
         if not ((determined > int(self.determined[b].sum()) or determined == fine.determined.shape[1])
-                and int(fine.trusted.sum()) > int(self.trusted[b].sum())):
+                and int(fine.trusted.sum()) >= int(self.trusted[b].sum())):
             return False
         for name in MatchGeometry.FIELDS:
             getattr(self, name)[b] = getattr(fine, name)[0]
@@ -298,8 +302,9 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     ``descriptors`` (B, N, D, H/8, W/8) pretrained descriptor maps, ``images`` (B, N, 3, H, W) in [0, 1] (any
     aspect: the estimator gives the frames their own), ``K`` (B, N, 3, 3) in pixels of those images.
     ``confirm_weak``: a weak frame (under CHAIN_BELOW inliers, located by no registration) keeps its rotation
-    only when a second solve agrees, never on its own inliers: for a finer octave, whose more cells give a
-    chance solution more inliers (kitti_seq1 at 1024²: lone solves of 36 and 48 inliers, 31–36° off).
+    only when a second solve agrees, never on its own inliers, nor seeds the registration: for a finer octave,
+    whose more cells give a chance solution more inliers (kitti_seq1 at 1024²: lone solves of 36 and 48
+    inliers, 31–36° off).
     ``frame_keys`` (B lists of N keys) name the frames in ``memo``, which keeps what is computed of two frames
     alone for the next windows (the defaults: the window's own positions, in a memo of this call).
     """
@@ -405,7 +410,9 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
         # that have one: each registered frame's cells triangulated against its best partner, then PnP.
         registered = [0] + [i for i in range(1, N) if i in located_ids or i in scale]  # scale: well-seen only
-        if len(registered) == 1:  # no frame is well seen: the best-seen moving one fixes the window's scale
+        # No frame is well seen: the best-seen moving one fixes the window's scale, except at a finer octave, where
+        # it is a lone weak solve too (kitti_seq1's (30, 11, 10) at 1024²: a seed of 48 inliers 31° off).
+        if len(registered) == 1 and not confirm_weak:
             seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= TRUST_INLIERS]
             if seeds:
                 k = max(seeds, key=lambda i: fits[i].inliers)

@@ -242,11 +242,11 @@ def test_a_component_is_turned_onto_the_rays_as_one():
     torch.testing.assert_close(R[0, 2:], R_rays[0, 2:], rtol=0, atol=1e-12)
 
 
-def test_a_finer_solve_is_taken_only_when_it_adds_strong_frames():
-    """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames but
-    adds no strong one (≥ CHAIN_BELOW inliers) is refused and changes nothing; one that adds a strong frame is
-    taken whole. For a window determined whole on weak frames, a finer solve that makes one strong is taken, one
-    that does so by losing a frame is refused; for one determined in part, as many frames is not enough."""
+def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
+    """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames (or
+    all of them) with at least as many strong ones (≥ CHAIN_BELOW inliers) is taken whole; one that loses a strong
+    frame, or a frame, is refused and changes nothing; for a window determined in part, as many frames is not
+    enough."""
     from models.match_geometry import CHAIN_BELOW, MatchGeometry
     from vo.geometry import so3_exp
 
@@ -259,26 +259,28 @@ def test_a_finer_solve_is_taken_only_when_it_adds_strong_frames():
 
     coarse = geometry([True, True, False, False], [0, 2 * CHAIN_BELOW, 0, 0], [0, 0, -1, -1])
     before = {name: getattr(coarse, name).clone() for name in MatchGeometry.FIELDS}
-    weak_only = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
-    assert not coarse.take_finer(0, weak_only)
+    losing = geometry([True, True, True, False], [0, CHAIN_BELOW - 1, CHAIN_BELOW - 1, 0], [0, 0, 0, -1])
+    assert not coarse.take_finer(0, losing)  # one more frame, one strong frame fewer
     for name in MatchGeometry.FIELDS:
         assert torch.equal(getattr(coarse, name), before[name]), name
-    fine = geometry([True, True, True, False], [0, 3 * CHAIN_BELOW, CHAIN_BELOW, 0], [0, 0, 0, 1])
-    assert coarse.take_finer(0, fine)
+    whole = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
+    assert coarse.take_finer(0, whole)  # two more frames, weak, and the strong one kept
     for name in MatchGeometry.FIELDS:
-        assert torch.equal(getattr(coarse, name), getattr(fine, name)), name
+        assert torch.equal(getattr(coarse, name), getattr(whole, name)), name
 
     weak = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
     assert not weak.take_finer(0, geometry([True, True, True, False], [0, 2 * CHAIN_BELOW, CHAIN_BELOW, 0],
-                                           [0, 0, 0, -1]))
+                                           [0, 0, 0, -1]))  # a frame lost
     stronger = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW, CHAIN_BELOW - 1], [0, 0, 0, 0])
     assert weak.take_finer(0, stronger)
     assert torch.equal(weak.inliers, stronger.inliers) and torch.equal(weak.centres, stronger.centres)
+    assert not stronger.take_finer(0, geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1],
+                                               [0] * 4))  # all frames, a strong one fewer
 
     part = geometry([True, True, False, True], [0, CHAIN_BELOW - 1, 0, CHAIN_BELOW - 1], [0, 0, -1, 0])
     assert not part.take_finer(0, geometry([True, True, False, True], [0, CHAIN_BELOW, 0, CHAIN_BELOW - 1],
                                            [0, 0, -1, 0]))
-    assert part.take_finer(0, geometry([True] * 4, [0, CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0] * 4))
+    assert part.take_finer(0, geometry([True] * 4, [0, CHAIN_BELOW - 1, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0] * 4))
 
 
 def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
@@ -334,6 +336,31 @@ def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
     assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 150  # measured 354
     assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
     assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
+
+
+def test_a_walk_set_the_first_octave_leaves_open_is_determined_whole_two_octaves_finer():
+    """A hand-held walk's evaluation set (1, 8, 15), a 47.5° turn from frame 1 to 15: at 256² frame 15 is unsolved;
+    at 1024² every frame is determined, frame 15 registered through frame 8 on few inliers (measured 26, not
+    strong), and that solve is taken: frame 15 within 1° (measured 0.3°). Requiring a new strong frame left it
+    to the rays, 46° off."""
+    from models.data.synthetic import SyntheticScene
+    from models.evaluation import prepare_native_frames
+    from models.match_geometry import CHAIN_BELOW
+    from vo.normalize import normalize_sequence
+
+    window = SyntheticScene(10000, 256, 16, "trajectory").window([1, 8, 15])
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert 45.0 < _rot_err_deg(np.eye(3), T[2, :3, :3]) < 50.0
+
+    def frames(level):
+        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
+        return torch.from_numpy(images)[None], torch.from_numpy(K.astype(np.float32))[None]
+
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    assert not bool(net.solve_geometry(*frames(0)).solved[0, 2])
+    g = net.solve_geometry(*frames(0), finer=frames)
+    assert g.determined.all() and int(g.inliers[0, 2]) < CHAIN_BELOW
+    assert max(_rot_err_deg(g.R_world_from_cam[0, k].numpy(), T[k, :3, :3]) for k in (1, 2)) < 1.0
 
 
 def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():
