@@ -314,21 +314,28 @@ def test_a_wide_pair_the_cells_cannot_match_is_solved_an_octave_finer():
     assert asked == [1, 2] and g.determined.all() and not g.trusted.all()
 
 
-def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
-    """A hand-held walk's frames 11 and 1 (a 34.7° turn, 256² renders): no solve from the cells of the frames
-    or of the frames at 512²; 2-px cells (the frames at 1024², ``finer(2)``) solve it within 1°."""
+def _walk_octaves(rows):
+    """A hand-held walk's frames ``rows`` (seed 10000, 256² renders): their normalised poses ``(N, 4, 4)`` and
+    ``frames(level)``, the frames ``level`` octaves finer (4^level × 256² pixels) as the solve's tensors."""
     from models.data.synthetic import SyntheticScene
     from models.evaluation import prepare_native_frames
     from vo.normalize import normalize_sequence
 
-    window = SyntheticScene(10000, 256, 16, "trajectory").window([11, 1])
+    window = SyntheticScene(10000, 256, 16, "trajectory").window(list(rows))
     T, _ = normalize_sequence(window.T_world_from_cam)
-    assert 34.0 < _rot_err_deg(np.eye(3), T[1, :3, :3]) < 36.0
 
     def frames(level):
         images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
         return torch.from_numpy(images)[None], torch.from_numpy(K.astype(np.float32))[None]
 
+    return T, frames
+
+
+def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
+    """A hand-held walk's frames 11 and 1 (a 34.7° turn, 256² renders): no solve from the cells of the frames
+    or of the frames at 512²; 2-px cells (the frames at 1024², ``finer(2)``) solve it within 1°."""
+    T, frames = _walk_octaves([11, 1])
+    assert 34.0 < _rot_err_deg(np.eye(3), T[1, :3, :3]) < 36.0
     net = CameraRayTokenNet(get_preset("small")).eval()
     at_512 = net.solve_geometry(*frames(0), finer=lambda level: frames(1))  # every level given the 512² frames
     assert not bool(at_512.solved[0, 1])
@@ -343,19 +350,10 @@ def test_a_walk_set_the_first_octave_leaves_open_is_determined_whole_two_octaves
     at 1024² every frame is determined, frame 15 registered through frame 8 on few inliers (measured 26, not
     strong), and that solve is taken: frame 15 within 1° (measured 0.3°). Requiring a new strong frame left it
     to the rays, 46° off."""
-    from models.data.synthetic import SyntheticScene
-    from models.evaluation import prepare_native_frames
     from models.match_geometry import CHAIN_BELOW
-    from vo.normalize import normalize_sequence
 
-    window = SyntheticScene(10000, 256, 16, "trajectory").window([1, 8, 15])
-    T, _ = normalize_sequence(window.T_world_from_cam)
+    T, frames = _walk_octaves([1, 8, 15])
     assert 45.0 < _rot_err_deg(np.eye(3), T[2, :3, :3]) < 50.0
-
-    def frames(level):
-        images, K = prepare_native_frames(window, 4 ** level * 256 ** 2)
-        return torch.from_numpy(images)[None], torch.from_numpy(K.astype(np.float32))[None]
-
     net = CameraRayTokenNet(get_preset("small")).eval()
     assert not bool(net.solve_geometry(*frames(0)).solved[0, 2])
     g = net.solve_geometry(*frames(0), finer=frames)
