@@ -173,7 +173,7 @@ class VisualOdometry:
         self.degenerate_frames: dict[str, int] = {"blank": 0, "repeated": 0}
         self._thumbs: dict[int, np.ndarray] = {}  # keyframe → small grey image, for input-level degeneracy
         self._last_thumb: np.ndarray | None = None
-        self._typical_step = 0.0  # mean keyframe step of the accepted windows (world units)
+        self._typical_step = 0.0  # mean step between determined keyframes of the last such window (world units)
         self._last_scale = 1.0
         self._determined: set[int] = set()  # frames some window's estimator determined (WindowEstimate.reliable)
         self._last_kf_gray: np.ndarray | None = None
@@ -320,7 +320,7 @@ class VisualOdometry:
             T_anchor = se3_inverse(T_win[0])  # frame 0 becomes the world frame
         else:
             # The scale rests on the overlap frames this window and an earlier one determined, when at least two
-            # are (else on all of the overlap).
+            # are (else on the typical step before, or failing that on all of the overlap).
             trusted = [k for k in overlap if reliable[k] and ids[k] in self._determined]
             scale = self._window_scale(T_win, ids, trusted) if len(trusted) >= 2 else \
                 self._continued_scale(T_win, ids, reliable) or self._window_scale(T_win, ids, overlap)
