@@ -407,7 +407,7 @@ class VisualOdometry:
             self.graph.add_prior(ids[0], np.eye(4))
         steps = np.linalg.norm(np.diff(T_win[:, :3, 3], axis=0), axis=-1)
         floor = self.cfg.translation_sigma_floor * max(float(steps.mean()), 1e-9)
-        sure = steps[reliable[:-1] & reliable[1:]]  # the steps between determined frames
+        sure = _determined_steps(T_win, reliable)
         for a in range(len(ids)):
             for b in range(a + 1, len(ids)):
                 T_ab = relative_pose(T_win[a], T_win[b])
@@ -423,7 +423,7 @@ class VisualOdometry:
         before, for a window whose overlap no estimator determined (a capture that jumps: its overlap's poses
         are the rays' and their translations say nothing; fitted to them, ngp_fox's scale fell 300× after its
         jump and stayed there). None when the window has no such step."""
-        steps = np.linalg.norm(np.diff(T_win[:, :3, 3], axis=0), axis=-1)[reliable[:-1] & reliable[1:]]
+        steps = _determined_steps(T_win, reliable)
         if not len(steps) or steps.mean() <= 1e-12 or self._typical_step <= 0:
             return None
         msg = f"window at frame {ids[0]}: no determined frames on the overlap; scale continued from the steps before"
@@ -505,6 +505,12 @@ class VisualOdometry:
             keyframe_indices=kf,
         )
 
+
+
+def _determined_steps(T_win: np.ndarray, reliable: np.ndarray) -> np.ndarray:
+    """Lengths of a window's steps ``(N, 4, 4)`` → ``(M,)`` between consecutive frames both determined."""
+    steps = np.linalg.norm(np.diff(T_win[:, :3, 3], axis=0), axis=-1)
+    return steps[reliable[:-1] & reliable[1:]]
 
 def interpolate_pose(
     T_a: np.ndarray, T_b: np.ndarray, t_a: float, t_b: float, t: float, i_a: int, i_b: int, i: int
