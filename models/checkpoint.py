@@ -194,11 +194,20 @@ def _few(what: str, keys: list[str], n: int = 5) -> str:
     return f"{len(keys)} {what} keys ({', '.join(keys[:n])}{more})"
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, note: str | None = None) -> Path:
+def export_checkpoint(src: str | Path, dst: str | Path, note: str | None = None,
+                      zero_residual: bool = False) -> Path:
     """Write an inference checkpoint: weights, config, step and data description of ``src`` without the
-    optimiser state (a third of the size). ``note`` (e.g. the training command) goes to ``extra["export_note"]``."""
+    optimiser state (a third of the size). ``note`` (e.g. the training command) goes to ``extra["export_note"]``.
+
+    ``zero_residual``: a geometric pose head's learned residual set to the identity, so the head outputs its
+    geometric start (``extra["residual_zeroed"]``); the shipped checkpoint is made so."""
     model, meta = load_model(src)  # validates before anything is written
     extra = {**meta.get("extra", {}), "exported_from": Path(src).name}
+    if zero_residual:
+        if model.pose_head is None or not model.cfg.pose.geometric:
+            raise CheckpointError(f"{src}: --zero-residual needs a geometric pose head (pose.geometric = true)")
+        model.pose_head.zero_residual()
+        extra["residual_zeroed"] = True
     if note:
         extra["export_note"] = note
     return save_checkpoint(dst, model, None, meta.get("step", 0), meta.get("data_description"), extra)
