@@ -109,7 +109,7 @@ class CameraRayTokenNet(nn.Module):
             return
         if not bool(torch.isfinite(images).all()):
             raise ValueError("images contain NaN or inf")
-        lo, hi = float(images.amin()), float(images.amax())
+        lo, hi = float(images.detach().amin()), float(images.detach().amax())  # a range check: no gradient
         if lo < -IMAGE_RANGE_TOL or hi > 1 + IMAGE_RANGE_TOL:
             raise ValueError(f"images must be in [0, 1], got values in [{lo:.3g}, {hi:.3g}]")
         if not bool(torch.isfinite(K).all()):
