@@ -44,7 +44,7 @@ VARIANTS = (
     Variant("notanh", "head, no tanh", ("--no-tanh",)),
     Variant("render", "head, render loss on", ("--render-weight", "1")),
 )
-RR = VARIANTS[2]
+HEAD, RR = VARIANTS[0], VARIANTS[2]  # the default model; ray regression*, evaluated in its run
 
 
 def _vo(*args: str, log: Path, threads: int) -> None:
@@ -87,9 +87,9 @@ def checkpoint(v: Variant, a: argparse.Namespace) -> Path:
 def evaluate(v: Variant, a: argparse.Namespace) -> None:
     """One ``vo eval`` per variant; ray regression*'s rows come with the default model's (``--baseline-checkpoint``)."""
     out = a.out / f"eval_{v.name}.json"
-    if v.name == "rr" or out.is_file():
+    if v is RR or out.is_file():
         return
-    baseline = ("--baseline-checkpoint", str(checkpoint(RR, a))) if v.name == "head" else ()
+    baseline = ("--baseline-checkpoint", str(checkpoint(RR, a))) if v is HEAD else ()
     _vo("eval", "--checkpoint", str(checkpoint(v, a)), *baseline, "--data", a.data, "--orderings", str(a.orderings),
         "--device", a.device, "--no-progress", "--json", str(out), log=a.out / f"{v.name}.eval.log",
         threads=a.threads)
@@ -101,11 +101,11 @@ def table(a: argparse.Namespace) -> str:
     rows: list[tuple[str, dict]] = []
     head = json.loads((a.out / "eval_head.json").read_text())
     for v in VARIANTS:
-        if v.name == "rr":
+        if v is RR:
             rows.append((v.label, head["ray_regression*"]))
             continue
         rows.append((v.label, json.loads((a.out / f"eval_{v.name}.json").read_text())["ours"]))
-        if v.name == "head":
+        if v is HEAD:
             rows.append(("head model's rays, classical conversion", head["classical"]))
     ns = sorted(rows[0][1]["rotation@15"], key=int)
     lines = [f"`{a.data}`, {a.orderings} orderings; {a.steps} steps × {a.batch_size} windows, lr {a.lr}, "
