@@ -288,19 +288,11 @@ def test_the_sequence_adjustment_tracks_for_itself_and_gives_up_without_texture(
     assert blank.stats["adjusted"] == 0 and blank.stats["landmarks"] == 0
 
 
-def test_frames_the_gate_leaves_bare_keep_their_best_tracks():
-    """Two frames of a 12-frame chain 4° off: every track through them reprojects beyond the 3 px gate, so the
-    gate alone leaves them without a landmark and the adjustment cannot move them (they stay 4.1° off; the
-    classical front-end's 300-frame walk through the sequence adjustment: 0.27 → 6.1 % of the path). Each frame
-    keeps its best-fitting tracks up to ``min_frame_landmarks``, and the two come back (measured 0.34° and 0.29°,
-    1.4 and 1.2 cm; tracks of 4 views at 4–6 m and 0.2 px of noise)."""
-    import gtsam
-
-    from vo.frontend.bundle import _TIGHT, _X, BundleConfig, bundle_adjust
-
-    rng = np.random.default_rng(0)
+def _chain_problem(V: int = 12, seed: int = 0):
+    """A synthetic chain for the adjustments: ``V`` cameras 0.1 apart turning 0.57° each, 60 points seen by each
+    run of 4 frames at 4–6 m, 0.2 px of noise. Returns ``K``, the true poses and the tracks."""
+    rng = np.random.default_rng(seed)
     K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
-    V = 12
     T_true = np.stack([se3_from_Rt(so3_exp(np.array([0, 0.01 * k, 0])), np.array([0.1 * k, 0, 0]))
                        for k in range(V)])
     tracks = []
@@ -309,12 +301,24 @@ def test_frames_the_gate_leaves_bare_keep_their_best_tracks():
             views = np.arange(s, s + 4)
             p = np.stack([K @ (se3_inverse(T_true[k])[:3] @ np.append(x, 1.0)) for k in views])
             tracks.append((views, p[:, :2] / p[:, 2:] + rng.normal(0, 0.2, (4, 2))))
+    return K, T_true, tracks
+
+
+def test_frames_the_gate_leaves_bare_keep_their_best_tracks():
+    """Two frames of a 12-frame chain 4° off: every track through them reprojects beyond the 3 px gate, so the
+    gate alone leaves them without a landmark and the adjustment cannot move them (they stay 4.1° off; the
+    classical front-end's 300-frame walk through the sequence adjustment: 0.27 → 6.1 % of the path). Each frame
+    keeps its best-fitting tracks up to ``min_frame_landmarks``, and the two come back (measured 0.34° and 0.29°,
+    1.4 and 1.2 cm; tracks of 4 views at 4–6 m and 0.2 px of noise)."""
+    from vo.frontend.bundle import BundleConfig, bundle_adjust
+    from vo.frontend.schur import Gauge
+
+    K, T_true, tracks = _chain_problem()
+    V = len(T_true)
     T_init = T_true.copy()
     for k in (5, 6):
         T_init[k, :3, :3] = T_init[k, :3, :3] @ so3_exp(np.radians([0, 4.0, 1.0]))
-    priors = gtsam.NonlinearFactorGraph()
-    for k in (0, V - 1):
-        priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_true[k]), _TIGHT))
+    priors = Gauge(fixed=(0, V - 1))
 
     def errors(per_frame: int):
         T, stats = bundle_adjust(K, T_init, tracks, priors, BundleConfig(min_frame_landmarks=per_frame))

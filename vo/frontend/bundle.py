@@ -1,9 +1,11 @@
-"""Local bundle adjustment in GTSAM over each window, usable with every window estimator (``--refine ba``).
+"""Local bundle adjustment over each window, usable with every window estimator (``--refine ba``).
 
 :class:`BundleAdjustedEstimator` wraps an estimator: its window poses are the initial values; landmarks are the
 feature tracks seen in at least ``min_views`` frames of the window (the estimator's own tracks when it has them,
-KLT tracks otherwise), triangulated from the initial poses. The graph holds camera poses (``Pose3``, camera to
-reference) and landmarks (``Point3``) with one ``GenericProjectionFactorCal3_S2`` (Huber kernel) per observation.
+KLT tracks otherwise), triangulated from the initial poses. The problem is GTSAM's graph of camera poses
+(``Pose3``, camera to reference) and landmarks (``Point3``) with one ``GenericProjectionFactorCal3_S2`` (Huber
+kernel) per observation, solved by the dense Schur-complement LM of :mod:`vo.frontend.schur` (the windows) or
+by GTSAM (the sequence).
 
 Gauge and scale: the adjuster keeps its own chain of refined poses. A window's frames that an earlier window
 already refined (the overlap, ≥ 2 frames with the default stride) enter the graph as constants, and the window's
@@ -32,10 +34,10 @@ import logging
 import time
 from dataclasses import dataclass, replace
 
-import gtsam
 import numpy as np
 
 from vo.frames import Frame
+from vo.frontend.schur import Gauge, Problem, camera_points, solve
 from vo.frontend.tracks import KLTTracker, TrackerConfig, Tracks
 from vo.geometry import Sim3, orthonormalised_pose, se3_inverse, umeyama_alignment
 from vo.odometry import WindowEstimate, WindowQuality
@@ -56,14 +58,7 @@ class BundleConfig:
     relative_tolerance: float = 1e-4
     outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
     context_frames: int = 8  # refined frames before a window held as constants in its second pass (0: none)
-
-
-def _X(k: int) -> int:
-    return gtsam.symbol("x", k)
-
-
-def _L(j: int) -> int:
-    return gtsam.symbol("l", j)
+    solver: str = "dense"  # "dense" (Schur-complement LM) or "gtsam"; the sequence adjustment's is GTSAM's (schur.py)
 
 
 def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]]):
@@ -98,9 +93,6 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
     return X, worst
 
 
-_TIGHT = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-
-
 def tracks_of(tracks: Tracks, frame_ids: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every track seen in ``frame_ids``, as ``(views (m,) — places in frame_ids, pixels (m, 2))``."""
     per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
@@ -113,14 +105,15 @@ def tracks_of(tracks: Tracks, frame_ids: list[int]) -> list[tuple[np.ndarray, np
     return [(np.array(v), np.array(p).reshape(-1, 2)) for v, p in per_track.values()]
 
 
-def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]],
-                  priors: gtsam.NonlinearFactorGraph, cfg: BundleConfig) -> tuple[np.ndarray | None, dict]:
+def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]], gauge: Gauge,
+                  cfg: BundleConfig) -> tuple[np.ndarray | None, dict]:
     """Poses ``T_ref_from_cam`` ``(V, 4, 4)`` and landmarks adjusted from ``T_init`` over ``tracks`` (as
-    :func:`tracks_of`), with ``priors`` fixing the gauge. Landmarks are triangulated from the initial poses and kept
-    when they reproject within ``max_init_error_px`` (the better-fitting half when fewer than ``min_landmarks``
+    :func:`tracks_of`), with ``gauge`` holding gauge and scale. Landmarks are triangulated from the initial poses and
+    kept when they reproject within ``max_init_error_px`` (the better-fitting half when fewer than ``min_landmarks``
     do), and a frame left with fewer than ``min_frame_landmarks`` takes its best-fitting other tracks
-    (:func:`_covering`); a second pass drops the observations the first left ``outlier_px`` off. Returns None for the poses with
-    fewer than 20 landmarks; raises ``RuntimeError`` (its ``stats`` attribute set) for an indeterminate system."""
+    (:func:`_covering`); a second pass drops the observations the first left ``outlier_px`` off. Returns None for the
+    poses with fewer than 20 landmarks; raises ``RuntimeError`` (its ``stats`` attribute set) for an indeterminate
+    system."""
     c = cfg
     V = len(T_init)
     X, worst = triangulate_tracks(K, np.stack([se3_inverse(T) for T in T_init]), tracks)
@@ -132,49 +125,37 @@ def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarr
     stats = {"landmarks": float(len(good))}
     if len(good) < 20:
         return None, {**stats, "reproj_before_px": float("nan"), "reproj_after_px": float("nan")}
-    cal = gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2])
-    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k),
-                                           gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
-    obs_all = [(k, j, p) for j in good for k, p in zip(tracks[j][0].tolist(), tracks[j][1], strict=True)]
-    obs = (np.array([o[0] for o in obs_all]), np.array([o[1] for o in obs_all]), np.array([o[2] for o in obs_all]))
-    # The factors are built once for both passes, with the keys computed once: building them is most of the
-    # Python time of an adjustment.
-    x_key = [_X(k) for k in range(V)]
-    l_key = {int(j): _L(int(j)) for j in good}
-    factors = [gtsam.GenericProjectionFactorCal3_S2(p, noise, x_key[k], l_key[j], cal) for k, j, p in obs_all]
-
-    def problem(keep: np.ndarray, poses, points) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-        graph, values = gtsam.NonlinearFactorGraph(priors), gtsam.Values()
-        for m in np.flatnonzero(keep):
-            graph.add(factors[m])
-        for k in range(V):
-            values.insert(x_key[k], poses(k))
-        for j in np.unique(obs[1][keep]):
-            values.insert(l_key[int(j)], points(int(j)))
-        return graph, values
-
-    graph, values = problem(np.ones(len(obs_all), bool), lambda k: gtsam.Pose3(T_init[k]),
-                            lambda j: gtsam.Point3(*X[j]))
-    before = _reprojection_rms(_reprojection_errors(values, obs, V, K))
+    m = np.array([len(tracks[j][0]) for j in good])
+    problem = Problem(np.asarray(K, np.float64), np.concatenate([tracks[j][0] for j in good]),
+                      np.repeat(np.arange(len(good)), m), np.concatenate([tracks[j][1] for j in good]),
+                      gauge, c.pixel_sigma, c.huber_k)
+    n_obs = len(problem.views)
+    T, X = np.asarray(T_init, np.float64), X[good]
+    before = _reprojection_rms(_reprojection_errors(problem, T, X))
     stats["reproj_before_px"] = before
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(c.max_iterations)
-    params.setRelativeErrorTol(c.relative_tolerance)
+
+    def run(p: Problem, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = solve(p, T, X, c.max_iterations, c.relative_tolerance, c.solver)
+        return out.T_ref_from_cam, out.points
+
     try:
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        T, X = run(problem, T, X)
         # Second pass without the observations the first left far off (tracks that slid along an edge).
-        keep = _reprojection_errors(result, obs, V, K) < c.outlier_px
+        keep = _reprojection_errors(problem, T, X) < c.outlier_px
         if (~keep).any() and keep.sum() >= 40:
-            graph, values = problem(keep, lambda k: result.atPose3(_X(k)),
-                                    lambda j: result.atPoint3(_L(j)))
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-            obs = tuple(o[keep] for o in obs)
+            seen = np.unique(problem.landmarks[keep])
+            renumber = np.full(len(X), -1)
+            renumber[seen] = np.arange(len(seen))
+            problem = replace(problem, views=problem.views[keep], landmarks=renumber[problem.landmarks[keep]],
+                              pixels=problem.pixels[keep])
+            T, X = run(problem, T, X[seen])
     except RuntimeError as err:
         err.stats = {**stats, "reproj_after_px": before}
         raise
-    after = _reprojection_rms(_reprojection_errors(result, obs, V, K))
-    stats.update(reproj_after_px=after, outliers=float(len(obs_all) - len(obs[0])), observations=float(len(obs[0])))
-    return np.stack([result.atPose3(_X(k)).matrix() for k in range(V)]), stats
+    after = _reprojection_rms(_reprojection_errors(problem, T, X))
+    stats.update(reproj_after_px=after, outliers=float(n_obs - len(problem.views)),
+                 observations=float(len(problem.views)))
+    return T, stats
 
 
 class BundleAdjustedEstimator:
@@ -305,21 +286,17 @@ class BundleAdjustedEstimator:
         tracks.sort(key=lambda vp: (-int((vp[0] >= n_ctx).sum()), -len(vp[0])))
         tracks = tracks[: c.max_landmarks]
         stats = {"fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx)}
-        priors = gtsam.NonlinearFactorGraph()
-        # Fixed frames as very tight priors: a hard constraint would force the slow QR elimination.
-        for k in fixed:
-            priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T_init[k]), _TIGHT))
-        if len(fixed) < 2:  # a new chain: its first pose fixed, the last softly held (sets the scale)
-            if not fixed:
-                priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T_init[0]), _TIGHT))
-            priors.add(gtsam.PriorFactorPose3(_X(len(all_ids) - 1), gtsam.Pose3(T_init[-1]),
-                                              gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.1] * 3, [0.05] * 3])))
+        if len(fixed) >= 2:
+            gauge = Gauge(fixed=tuple(fixed))
+        else:  # a new chain: its first pose fixed, the last softly held (sets the scale)
+            gauge = Gauge(fixed=tuple(fixed) or (0,),
+                          priors=((len(all_ids) - 1, T_init[-1], np.r_[[0.1] * 3, [0.05] * 3]),))
         try:
-            T_out, solve = bundle_adjust(K, T_init, tracks, priors, c)
+            T_out, solved = bundle_adjust(K, T_init, tracks, gauge, c)
         except RuntimeError as err:  # an indeterminate system: keep the estimator's poses
             log.warning("window at frame %d: bundle adjustment failed (%s); initial poses kept", ids[0], err)
             return T_init[n_ctx:], {**stats, **getattr(err, "stats", {})}
-        stats.update(solve)
+        stats.update(solved)
         return (None if T_out is None else T_out[n_ctx:]), stats
 
     def _remember(self, ids: list[int], T_ref_from_cam: np.ndarray) -> None:
@@ -391,25 +368,22 @@ class SequenceAdjuster:
             log.warning("sequence bundle adjustment skipped: %s", f"no tracks for frame {missing[0]}" if missing
                         else "fewer than 3 frames" if len(ids) < 3 else "no frame observed")
             return T
-        cfg = replace(self.cfg, max_iterations=self.max_iterations)
+        # GTSAM's sparse elimination: the dense solver's coupling grows as frames × landmarks, and it holds no scale.
+        cfg = replace(self.cfg, max_iterations=self.max_iterations, solver="gtsam")
         totals = dict.fromkeys(("landmarks", "observations", "outliers", "tracks"), 0.0)
         sq = {"reproj_before_px": 0.0, "reproj_after_px": 0.0}
         pieces = self.pieces(len(ids))
         for a, b in pieces:
             tracks = [(v, p) for v, p in tracks_of(self.tracks, ids[a:b]) if len(v) >= cfg.min_views]
-            priors = gtsam.NonlinearFactorGraph()
             if a == 0:
                 d = np.linalg.norm(T[a:b, :3, 3] - T[a, :3, 3], axis=1)
                 far = int(np.argmax(d))
-                priors.add(gtsam.PriorFactorPose3(_X(0), gtsam.Pose3(T[a]), _TIGHT))
-                if d[far] > 0:  # the scale alone, by one distance: a pose prior would also pull on the shape
-                    priors.add(gtsam.RangeFactorPose3(_X(0), _X(far), float(d[far]),
-                                                      gtsam.noiseModel.Isotropic.Sigma(1, 1e-6 * d[far])))
+                # The scale alone, by one distance: a pose prior would also pull on the shape.
+                gauge = Gauge(fixed=(0,), scale=(far, float(d[far])) if d[far] > 0 else None)
             else:  # the frames the previous piece adjusted hold gauge and scale
-                for k in range(self.overlap):
-                    priors.add(gtsam.PriorFactorPose3(_X(k), gtsam.Pose3(T[a + k]), _TIGHT))
+                gauge = Gauge(fixed=tuple(range(self.overlap)))
             try:
-                T_out, stats = bundle_adjust(self.K, T[a:b], tracks, priors, cfg)
+                T_out, stats = bundle_adjust(self.K, T[a:b], tracks, gauge, cfg)
             except RuntimeError as err:
                 log.warning("sequence bundle adjustment of frames %d…%d failed (%s); the pose graph's poses kept",
                             ids[a], ids[b - 1], err)
@@ -477,18 +451,12 @@ def _covering(tracks: list[tuple[np.ndarray, np.ndarray]], worst: np.ndarray, go
     return np.concatenate([good, np.array(extra, np.int64)]) if extra else good
 
 
-def _reprojection_errors(values: gtsam.Values, obs: tuple[np.ndarray, np.ndarray, np.ndarray], n_views: int,
-                         K: np.ndarray) -> np.ndarray:
-    """Reprojection errors (px) ``(M,)`` of observations ``(views (M,), landmarks (M,), pixels (M, 2))``;
-    points behind a camera count as 10 px."""
-    views, lms, px = obs
-    T_cam_from_ref = np.stack([np.linalg.inv(values.atPose3(_X(k)).matrix()) for k in range(n_views)])
-    uniq, inv = np.unique(lms, return_inverse=True)
-    P = np.stack([values.atPoint3(_L(int(j))) for j in uniq])[inv]  # (M, 3)
-    x = (np.einsum("mij,mj->mi", T_cam_from_ref[views, :3, :3], P) + T_cam_from_ref[views, :3, 3]) @ K.T
+def _reprojection_errors(p: Problem, T_ref_from_cam: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Reprojection errors (px) ``(M,)`` of the problem's observations; points behind a camera count as 10 px."""
+    pc = camera_points(T_ref_from_cam, points, p.views, p.landmarks)[0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1)
-    return np.where(np.isfinite(e) & (x[:, 2] > 0), e, 10.0)
+        e = np.linalg.norm(pc[:, :2] / pc[:, 2:] * p.K[[0, 1], [0, 1]] + p.K[:2, 2] - p.pixels, axis=1)
+    return np.where(np.isfinite(e) & (pc[:, 2] > 0), e, 10.0)
 
 
 def _reprojection_rms(errors: np.ndarray) -> float:
