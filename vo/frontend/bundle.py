@@ -94,15 +94,21 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
 
 
 def tracks_of(tracks: Tracks, frame_ids: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Every track seen in ``frame_ids``, as ``(views (m,) — places in frame_ids, pixels (m, 2))``."""
-    per_track: dict[int, tuple[list[int], list[np.ndarray]]] = {}
-    for k, i in enumerate(frame_ids):
-        tid, pts = tracks.observations(i)
-        for t, p in zip(tid.tolist(), pts, strict=True):
-            views = per_track.setdefault(t, ([], []))
-            views[0].append(k)
-            views[1].append(p)
-    return [(np.array(v), np.array(p).reshape(-1, 2)) for v, p in per_track.values()]
+    """Every track seen in ``frame_ids``, as ``(views (m,) — places in frame_ids, pixels (m, 2))``, in the order of
+    their first observation."""
+    obs = [tracks.observations(i) for i in frame_ids]
+    if not obs:
+        return []
+    tid = np.concatenate([t for t, _ in obs])
+    if not len(tid):
+        return []
+    pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for _, p in obs])
+    view = np.repeat(np.arange(len(frame_ids)), [len(t) for t, _ in obs])
+    order = np.argsort(tid, kind="stable")  # by track, each track's views in frame order
+    starts = np.flatnonzero(np.r_[True, tid[order][1:] != tid[order][:-1]])
+    groups = np.split(order, starts[1:])
+    groups.sort(key=lambda g: g[0])  # the order of the first observation (a stable sort keeps the ties' order)
+    return [(view[g], pts[g]) for g in groups]
 
 
 def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]], gauge: Gauge,
