@@ -277,7 +277,9 @@ def test_the_sequence_adjustment_tracks_for_itself_and_gives_up_without_texture(
     run = run_sequence(open_sequence(tmp_path / "seq"), _PerturbedGroundTruth(0), tmp_path / "b",
                        sequence_ba=adjuster)
     before, after = noisy.comparison.ate.percent_of_path, run.comparison.ate.percent_of_path
-    assert after < 0.6 * before, (before, after)  # 3.86 → 1.92 % measured
+    # 3.86 → 0.57 % measured (1.92 % when a pass stopped at 20 iterations, still crawling along the scale's range)
+    assert after < 0.25 * before, (before, after)
+    assert 20 < adjuster.stats["iterations"] <= 2 * adjuster.max_iterations
 
     blank = SequenceAdjuster()
     K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])

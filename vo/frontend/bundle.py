@@ -142,6 +142,7 @@ def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarr
 
     def run(p: Problem, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         out = solve(p, T, X, c.max_iterations, c.relative_tolerance, c.solver)
+        stats["iterations"] = stats.get("iterations", 0.0) + out.iterations  # both passes
         return out.T_ref_from_cam, out.points
 
     try:
@@ -332,12 +333,15 @@ class SequenceAdjuster:
     piece holding the shared frames the previous one adjusted: eliminating a landmark seen in m frames costs a
     dense (6m)² block, and 600 frames in one piece peaked at 4.4 GB."""
 
-    def __init__(self, estimator=None, config: BundleConfig | None = None, max_iterations: int = 20,
+    def __init__(self, estimator=None, config: BundleConfig | None = None, max_iterations: int = 100,
                  max_frames: int = 300, overlap: int = 50):
         if not 2 <= overlap < max_frames:
             raise ValueError(f"overlap must be in [2, max_frames), got {overlap} with max_frames {max_frames}")
         self.cfg = config or BundleConfig()
-        self.max_iterations = max_iterations  # the whole sequence converges in 5–10 (new_tsukuba, kitti_seq1)
+        # A pass converges in 3–5 from the network's windows (new_tsukuba, kitti_seq1, the walks and orbits). From a
+        # rough start GTSAM's LM crawls along the scale's tight range factor: 20 iterations left a walk from
+        # perturbed windows at 1.92 % of its path, 100 reach 0.57 % (tests/test_frontend.py).
+        self.max_iterations = max_iterations
         self.max_frames, self.overlap = max_frames, overlap
         shared = estimator.share_tracks() if isinstance(estimator, BundleAdjustedEstimator) else None
         self.tracker = KLTTracker(TrackerConfig()) if shared is None else None
@@ -376,7 +380,7 @@ class SequenceAdjuster:
             return T
         # GTSAM's sparse elimination: the dense solver's coupling grows as frames × landmarks, and it holds no scale.
         cfg = replace(self.cfg, max_iterations=self.max_iterations, solver="gtsam")
-        totals = dict.fromkeys(("landmarks", "observations", "outliers", "tracks"), 0.0)
+        totals = dict.fromkeys(("landmarks", "observations", "outliers", "tracks", "iterations"), 0.0)
         sq = {"reproj_before_px": 0.0, "reproj_after_px": 0.0}
         pieces = self.pieces(len(ids))
         for a, b in pieces:
@@ -402,7 +406,7 @@ class SequenceAdjuster:
             T[a:b] = T_out
             self.stats["adjusted"] += 1.0
             totals["tracks"] += len(tracks)
-            for k in ("landmarks", "observations", "outliers"):
+            for k in ("landmarks", "observations", "outliers", "iterations"):
                 totals[k] += stats[k]
             sq["reproj_before_px"] += (stats["observations"] + stats["outliers"]) * stats["reproj_before_px"] ** 2
             sq["reproj_after_px"] += stats["observations"] * stats["reproj_after_px"] ** 2
