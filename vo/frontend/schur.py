@@ -169,9 +169,9 @@ def solve_dense(p: Problem, T_init: np.ndarray, X_init: np.ndarray, max_iteratio
     rejected step and ÷10 after an accepted one, a step accepted when it achieves more than 1e-3 of the decrease
     its quadratic model predicts. (Marquardt's diagonal damping with Nielsen's update, as Ceres, converged to
     another basin from rough starts: 5.3× GTSAM's cost on the test's chain.) Fixed poses stay where they
-    start; a gauge's scale is GTSAM's to hold (:func:`solve_gtsam`). Stops when an accepted step lowers the cost by less
-    than ``relative_tolerance`` of it, after ``max_iterations`` accepted steps, or when λ passes 1e5. Raises
-    ``RuntimeError`` when the cameras' reduced system is singular at every damping."""
+    start; a gauge's scale is GTSAM's to hold (:func:`solve_gtsam`). Stops when an accepted step lowers the cost
+    by less than ``relative_tolerance`` of it, after ``max_iterations`` accepted steps, or when λ passes 1e5.
+    Raises ``RuntimeError`` when the cameras' reduced system is singular at every damping."""
     if p.gauge.scale is not None:
         raise ValueError("the dense solver holds no scale gauge: solve it with solve_gtsam")
     T, X = np.array(T_init, np.float64), np.array(X_init, np.float64)
