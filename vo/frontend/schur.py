@@ -143,11 +143,9 @@ def _normal_equations(p: Problem, T: np.ndarray, X: np.ndarray):
         A[6 * v:6 * v + 6, 6 * v:6 * v + 6] = H_cc[v]
     H_ll = _scatter(p.landmarks, H[:, 6:, 6:].reshape(M, 9), L).reshape(L, 3, 3)
     g_l = _scatter(p.landmarks, g[:, 6:], L)
-    # B[v, :, l, :] += the observation's 6×3 block: one scatter over (v, row, l, column).
-    rows = ((p.views[:, None, None] * 6 + np.arange(6)[:, None]) * L + p.landmarks[:, None, None]) * 3 \
-        + np.arange(3)
-    B = np.bincount(rows.reshape(-1), H[:, :6, 6:].reshape(-1), V * 6 * L * 3)
-    g_c, B = g_c.reshape(6 * V), B.reshape(6 * V, 3 * L)
+    # B[v, :, l, :] = the 6×3 block of the observation of l in v.
+    B = _scatter(p.views * L + p.landmarks, H[:, :6, 6:].reshape(M, 18), V * L).reshape(V, L, 6, 3)
+    g_c, B = g_c.reshape(6 * V), B.transpose(0, 2, 1, 3).reshape(6 * V, 3 * L)
     for v, T_prior, sigmas in p.gauge.priors:  # d Log(T_prior⁻¹·T·Exp(ξ))/dξ ≈ I near the prior
         rv = se3_log(se3_inverse(T_prior) @ T[v]) / sigmas
         s = slice(6 * v, 6 * v + 6)
