@@ -11,7 +11,10 @@ already computed:
    descriptors, the frame's side refined to sub-cell precision by a soft-argmax over the 3×3 cells around the
    best one, then to sub-pixel precision by Lucas–Kanade seeded with that match (forward-backward checked), so
    every frame observes the same reference points (the cell centres); a frame whose matches do not move is a
-   copy of the reference (identity);
+   copy of the reference (identity). The descriptors are not rotation invariant (upright, a frame rolled by 60°
+   about its axis has no solve), so a pair the upright cells leave weak is matched again with one frame turned
+   in its plane by each eighth of a turn (the encoder run on the turned frame, the matches and Lucas–Kanade in
+   it, mapped back), and the turn with the most confirmed matches is kept;
 3. a relative pose by PoseLib's LO-RANSAC on the bearings (each frame's own intrinsics);
 4. the scale of each frame's translation from the triangulated depths of the reference cells it shares with the
    frame of widest baseline (the median ratio), then the sequence normalisation: the farthest centre at 1.
@@ -88,6 +91,14 @@ FINER_PIXELS = 4
 FINER_OCTAVES = 2
 # Rows of the similarity matrix taken at once by the matching (bounds its memory at an octave-finer frame).
 MATCH_BLOCK_ROWS = 2048
+# In-plane turns (of 360° / TURNS) tried for a pair the upright descriptors leave under TRUST_INLIERS inliers:
+# XFeat's descriptors are not rotation invariant, and an orbit's views see the ground under the object turned by the
+# orbit's angle (a held-out orbit pair 119° apart, at 512²: 12 inliers upright, 68.8° off; 225 turned by 135°, 1.3°
+# off). The turn kept is the one with the most matches Lucas–Kanade confirms, when it has TURN_GAIN× the upright's;
+# turns are searched at octaves of at most TURN_MAX_CELLS cells (a 1024² frame's 16k cells would take seconds a turn).
+TURNS = 8
+TURN_GAIN = 1.5
+TURN_MAX_CELLS = 64 * 64
 # Lucas–Kanade refinement of the matches: window (px of the input) and forward-backward tolerance.
 LK_WINDOW = (15, 15)
 LK_FB_PX = 0.5
@@ -194,14 +205,18 @@ def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def mutual_matches(desc_a: torch.Tensor, desc_b: torch.Tensor, valid_a: torch.Tensor, valid_b: torch.Tensor,
-                   cells: tuple[int, int], cell_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of unit descriptors ``(C, D)`` of frames a and b, among their valid cells.
+                   cells: tuple[int, int], cell_uv: np.ndarray, cell_uv_b: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours of unit descriptors ``(C_a, D)`` and ``(C_b, D)`` of frames a and b, among their
+    valid cells; ``cells`` is b's grid (rows, columns), ``cell_uv`` a's cell centres ``(C_a, 2)`` and ``cell_uv_b``
+    b's (default: the same grid).
 
     Returns ``(cell_a (M,), uv_a (M, 2), uv_b (M, 2))``: the matched cells of a, their centres, and their
     positions in b to sub-cell precision (a soft-argmax over the valid cells of b in the 3×3 around the best one).
     The similarities are taken in blocks of rows, so an octave-finer frame (16k cells) never holds C_a × C_b.
     """
     Hc, Wc = cells
+    cell_uv_b = cell_uv if cell_uv_b is None else cell_uv_b
     ia, ib = torch.nonzero(valid_a).squeeze(1), torch.nonzero(valid_b).squeeze(1)
     if len(ia) == 0 or len(ib) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2))
@@ -226,7 +241,7 @@ def mutual_matches(desc_a: torch.Tensor, desc_b: torch.Tensor, valid_a: torch.Te
     s = (desc_b[idx] @ da[a][:, :, None]).squeeze(-1).masked_fill(~inside, -torch.inf)  # (M, 9)
     w = torch.softmax(s.double() / REFINE_TEMPERATURE, dim=1).numpy()
     cell_a = ia[a].numpy()
-    uv_b = (w[..., None] * cell_uv[idx.numpy()]).sum(axis=1)
+    uv_b = (w[..., None] * cell_uv_b[idx.numpy()]).sum(axis=1)
     return cell_a, cell_uv[cell_a], uv_b
 
 
@@ -249,6 +264,57 @@ def refine_subpixel(grey_a: np.ndarray, grey_b: np.ndarray, uv_a: np.ndarray, uv
     drift = np.linalg.norm((fwd - p_b).reshape(-1, 2), axis=1)
     ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < LK_FB_PX) & (drift < XFEAT_STRIDE)
     return fwd.reshape(-1, 2).astype(np.float64), ok
+
+
+@dataclass
+class _View:
+    """A frame as the matching sees it, upright or turned in its plane: the unit descriptors ``desc`` (C, D) and
+    ``valid`` (C,) cells of a ``cells`` (rows, columns) grid with centres ``cell_uv`` (C, 2), the ``grey`` (H, W)
+    uint8 image, and ``A`` (2, 3), the affine map from the upright frame's pixels to this view's."""
+
+    desc: torch.Tensor
+    valid: torch.Tensor
+    cells: tuple[int, int]
+    cell_uv: np.ndarray
+    grey: np.ndarray
+    A: np.ndarray
+
+    def to_view(self, uv: np.ndarray) -> np.ndarray:
+        return uv @ self.A[:, :2].T + self.A[:, 2]
+
+    def to_upright(self, uv: np.ndarray) -> np.ndarray:
+        A = cv2.invertAffineTransform(self.A)
+        return uv @ A[:, :2].T + A[:, 2]
+
+
+def turned_view(image: torch.Tensor, degrees: float, encode: Callable[[torch.Tensor], torch.Tensor]) -> _View:
+    """The frame ``image`` (3, H, W) in [0, 1] turned by ``degrees`` (counter-clockwise) about its centre, on a
+    canvas that holds all of it (sides rounded up to the cell stride), encoded by ``encode`` ((1, 3, H', W') →
+    (1, D, H'/8, W'/8)). Cells that reach past the frame's edge are not valid."""
+    H, W = image.shape[-2:]
+    A = cv2.getRotationMatrix2D(((W - 1) / 2, (H - 1) / 2), degrees, 1.0)
+    c, s = abs(A[0, 0]), abs(A[0, 1])
+    Wt = int(np.ceil((W * c + H * s) / XFEAT_STRIDE) * XFEAT_STRIDE)
+    Ht = int(np.ceil((W * s + H * c) / XFEAT_STRIDE) * XFEAT_STRIDE)
+    A[:, 2] += [(Wt - W) / 2, (Ht - H) / 2]
+    rgb = cv2.warpAffine(image.detach().float().cpu().permute(1, 2, 0).numpy(), A, (Wt, Ht), flags=cv2.INTER_LINEAR)
+    inside = cv2.warpAffine(np.ones((H, W), np.float32), A, (Wt, Ht), flags=cv2.INTER_NEAREST)
+    turned = torch.from_numpy(rgb).permute(2, 0, 1)[None]  # (1, 3, H', W')
+    desc = F.normalize(encode(turned)[0].float().cpu().flatten(1).T, dim=-1)  # (C, D)
+    Hc, Wc = Ht // XFEAT_STRIDE, Wt // XFEAT_STRIDE
+    whole = F.avg_pool2d(torch.from_numpy(inside)[None, None], XFEAT_STRIDE).flatten() > 1 - 1e-6
+    valid = textured_cells(turned[None])[0, 0] & whole
+    grey = (turned[0].mean(dim=0) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
+    return _View(desc, valid, (Hc, Wc), cell_centres_px(Hc, XFEAT_STRIDE, Wc).numpy(), grey, A)
+
+
+def _refine_in(view_a: _View, view_b: _View, uv_a: np.ndarray, uv_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_subpixel` of points ``uv_a`` of view a (its pixels) seeded at ``uv_b`` (view b's), the two
+    grey images padded at the bottom right to one size (Lucas–Kanade's pyramids need it)."""
+    ga, gb = view_a.grey, view_b.grey
+    H, W = max(ga.shape[0], gb.shape[0]), max(ga.shape[1], gb.shape[1])
+    pad = lambda g: g if g.shape == (H, W) else np.pad(g, ((0, H - g.shape[0]), (0, W - g.shape[1])))  # noqa: E731
+    return refine_subpixel(pad(ga), pad(gb), uv_a, uv_b)
 
 
 @dataclass
@@ -295,8 +361,8 @@ def _solve_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 
 @torch.no_grad()
 def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor, confirm_weak: bool = False,
-                   frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None
-                   ) -> MatchGeometry:
+                   frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None,
+                   encode: Callable[[torch.Tensor], torch.Tensor] | None = None) -> MatchGeometry:
     """The robust geometry of B windows (see the module docstring).
 
     ``descriptors`` (B, N, D, H/8, W/8) pretrained descriptor maps, ``images`` (B, N, 3, H, W) in [0, 1] (any
@@ -307,6 +373,9 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     inliers, 31–36° off).
     ``frame_keys`` (B lists of N keys) name the frames in ``memo``, which keeps what is computed of two frames
     alone for the next windows (the defaults: the window's own positions, in a memo of this call).
+    ``encode`` ((1, 3, H', W') in [0, 1] → (1, D, H'/8, W'/8), the encoder that gave ``descriptors``) lets a pair
+    that the upright descriptors barely match be matched with one frame turned in its plane (:data:`TURNS`);
+    None: upright only.
     """
     if (frame_keys is None) != (memo is None):
         raise ValueError("frame_keys and memo go together")
@@ -331,24 +400,76 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         keys = list(range(N)) if frame_keys is None else list(frame_keys[b])
         window_memo = FrameMemo() if memo is None else memo  # the far-frame steps ask for the same pairs again
 
-        def matches(j: int, i: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo):
-            """Frame j's cells found in frame i (:func:`mutual_matches`)."""
-            return memo(("matches", (Hc, Wc), keys[j], keys[i]), lambda: mutual_matches(
-                desc[b, j], desc[b, i], valid[b, j], valid[b, i], (Hc, Wc), cell_uv))
+        def view(i: int, t: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo) -> _View:
+            """Frame i as the matching sees it, turned by ``t`` of :data:`TURNS` turns (:func:`turned_view`)."""
+            if t == 0:
+                return _View(desc[b, i], valid[b, i], (Hc, Wc), cell_uv, grey[b, i], np.eye(2, 3))
+            return memo(("view", ((Hc, Wc), t), keys[i]),
+                        lambda: turned_view(images[b, i], 360.0 * t / TURNS, encode))
 
-        def tracked(j: int, i: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo):
-            """Frame j's cells found in i, refined: ``(cells_j, uv_j, uv_i, ok)`` (:func:`refine_subpixel`)."""
+        def matches_at(j: int, i: int, t: int, keys: list = keys, memo: FrameMemo = window_memo):
+            """Frame j's cells found in frame i turned by ``t`` (:func:`mutual_matches`), in i's upright pixels."""
+            def find():
+                vj, vi = view(j, 0), view(i, t)
+                cells_j, uv_j, uv_i = mutual_matches(vj.desc, vi.desc, vj.valid, vi.valid, vi.cells, vj.cell_uv,
+                                                     vi.cell_uv)
+                return cells_j, uv_j, uv_i if t == 0 else vi.to_upright(uv_i)
+            return memo(("matches", ((Hc, Wc), t), keys[j], keys[i]), find)
+
+        def refine_at(j: int, i: int, t: int, uv_j: np.ndarray, seed_i: np.ndarray, b: int = b):
+            """Points ``uv_j`` of frame j found in frame i by Lucas–Kanade from ``seed_i`` (i's upright pixels),
+            in i turned by ``t`` (:func:`refine_subpixel`)."""
+            if t == 0:
+                return refine_subpixel(grey[b, j], grey[b, i], uv_j, seed_i)
+            vi = view(i, t)
+            uv_i, ok = _refine_in(view(j, 0), vi, uv_j, vi.to_view(seed_i))
+            return vi.to_upright(uv_i), ok
+
+        def tracked_at(j: int, i: int, t: int, keys: list = keys, memo: FrameMemo = window_memo):
+            """Frame j's cells found in i turned by ``t``, refined: ``(cells_j, uv_j, uv_i, ok)``."""
             def refine():
-                cells_j, uv_j, uv_i = matches(j, i)
-                return (cells_j, uv_j, *refine_subpixel(grey[b, j], grey[b, i], uv_j, uv_i))
-            return memo(("tracked", (Hc, Wc), keys[j], keys[i]), refine)
+                cells_j, uv_j, uv_i = matches_at(j, i, t)
+                return (cells_j, uv_j, *refine_at(j, i, t, uv_j, uv_i))
+            return memo(("tracked", ((Hc, Wc), t), keys[j], keys[i]), refine)
 
-        def pair(i: int, j: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo) -> _PairFit | None:
-            """Frame i against frame j: frame j's cells found in frame i, refined, then the relative pose."""
+        def pair_at(i: int, j: int, t: int, b: int = b, keys: list = keys, memo: FrameMemo = window_memo
+                    ) -> _PairFit | None:
+            """Frame i against frame j: frame j's cells found in frame i turned by ``t``, refined, then the pose."""
             def solve():
-                cells_j, uv_j, uv_i, ok = tracked(j, i)
+                cells_j, uv_j, uv_i, ok = tracked_at(j, i, t)
                 return _solve_pair(uv_i[ok], uv_j[ok], Ks[b, i], Ks[b, j], cells_j[ok])
-            return memo(("pair", (Hc, Wc), keys[i], keys[j]), solve)
+            return memo(("pair", ((Hc, Wc), t), keys[i], keys[j]), solve)
+
+        def turn(j: int, i: int, keys: list = keys, memo: FrameMemo = window_memo) -> int:
+            """The turn of frame i under which frame j's cells are found in it: upright unless the upright solve
+            has under :data:`TRUST_INLIERS` inliers and another turn TURN_GAIN× as many matches that Lucas–Kanade
+            confirms (the chance matches of a wrong turn survive it too, so the solve gates the search)."""
+            def choose():
+                if encode is None or TURNS < 2 or Hc * Wc > TURN_MAX_CELLS:
+                    return 0
+                upright = pair_at(i, j, 0)
+                if upright is not None and upright.inliers >= TRUST_INLIERS:
+                    return 0
+                counts = {t: int(tracked_at(j, i, t)[3].sum()) for t in range(TURNS)}
+                best = max(counts, key=lambda t: counts[t])
+                return best if counts[best] >= TURN_GAIN * max(counts[0], MIN_INLIERS) else 0
+            return memo(("turn", (Hc, Wc), keys[j], keys[i]), choose)
+
+        def matches(j: int, i: int):
+            """Frame j's cells found in frame i, under the pair's :func:`turn`."""
+            return matches_at(j, i, turn(j, i))
+
+        def tracked(j: int, i: int):
+            """Frame j's cells found in i, refined: ``(cells_j, uv_j, uv_i, ok)`` (:func:`refine_subpixel`)."""
+            return tracked_at(j, i, turn(j, i))
+
+        def refine(j: int, i: int, uv_j: np.ndarray, seed_i: np.ndarray):
+            """Points of frame j found in frame i from seeds, under the pair's :func:`turn`."""
+            return refine_at(j, i, turn(j, i), uv_j, seed_i)
+
+        def pair(i: int, j: int) -> _PairFit | None:
+            """Frame i against frame j under the pair's :func:`turn`."""
+            return pair_at(i, j, turn(j, i))
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
         # Scales: each moving frame's depths of the reference cells against those of the widest baseline.
@@ -393,7 +514,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             if not candidates:
                 continue
             j = max(candidates, key=lambda j: len(candidates[j][0]))
-            located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], grey[b], Ks[b], Wc)
+            located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], refine, Ks[b], Wc, grey.shape[-2:])
             if located is not None:
                 if need and _agree(located[0], R_out[b, i]):
                     reg_pose[i] = located[:2]  # the direct solve keeps its own pose and scale
@@ -580,10 +701,11 @@ def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndar
     return best
 
 
-def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref: np.ndarray, m_ji, grey, Ks,
-                    Wc: int):
+def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref: np.ndarray, m_ji, refine, Ks,
+                    Wc: int, size: tuple[int, int]):
     """Frame i's ``(R_ref_from_i, centre, {reference cell: pixel})`` by PnP on the 3-D reference cells that frame
-    j sees, tracked from j into i (Lucas–Kanade seeded by the j → i descriptor matches), or None."""
+    j sees, tracked from j into i (``refine(j, i, uv_j, seeds)``: Lucas–Kanade seeded by the j → i descriptor
+    matches), or None; ``size`` (H, W) of the frames."""
     seen = [k for k, p in enumerate(cells_3d.tolist()) if p in fit_j.uv]
     if len(seen) < MIN_INLIERS:
         return None
@@ -593,8 +715,8 @@ def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref
     cell_of = (np.floor(uv_j[:, 1] / XFEAT_STRIDE) * Wc + np.floor(uv_j[:, 0] / XFEAT_STRIDE)).astype(int)
     median_flow = np.median(uv_i_cells - centres_j, axis=0) if len(cells_j) else np.zeros(2)
     seed = uv_j + np.array([flow.get(int(c), median_flow) for c in cell_of])
-    uv_i, ok = refine_subpixel(grey[j], grey[i], uv_j, seed)
-    H, W = grey[i].shape
+    uv_i, ok = refine(j, i, uv_j, seed)
+    H, W = size
     located = _pnp(uv_i[ok], X_ref[seen][ok], Ks[i], (W, H))
     if located is None:
         return None

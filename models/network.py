@@ -188,7 +188,7 @@ class CameraRayTokenNet(nn.Module):
     def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
                        finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
                        frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None,
-                       octaves: int = FINER_OCTAVES) -> MatchGeometry:
+                       octaves: int = FINER_OCTAVES, turns: bool = True) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
         with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
 
@@ -200,10 +200,13 @@ class CameraRayTokenNet(nn.Module):
         and that solve is taken when it determines more frames (or all), more of them strong
         (:meth:`MatchGeometry.take_finer`): more cells give a chance solution more inliers. ``frame_keys`` and
         ``memo`` (:class:`FrameMemo`) keep the finer frames' descriptors and every pair's matches and solve for
-        the next windows of a sequence."""
+        the next windows of a sequence. ``turns``: a pair the upright descriptors barely match is matched again with
+        one frame turned in its plane (``models.match_geometry.TURNS``)."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
-        geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K, frame_keys=frame_keys, memo=memo)
+        encode = (lambda x: self.encode(x.to(images.device))) if turns else None  # turned frames (models.match_geometry)
+        geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K, frame_keys=frame_keys, memo=memo,
+                                  encode=encode)
         for level in range(1, octaves + 1 if finer is not None else 1):
             retry = torch.nonzero(geometry.trusted.sum(dim=1) < N).flatten().tolist()
             if not retry:
@@ -214,7 +217,7 @@ class CameraRayTokenNet(nn.Module):
                 keys = None if frame_keys is None else frame_keys[b:b + 1]
                 feats = self._encode_once(frames[0], None if keys is None else keys[0], memo)  # (N, 64, H'/8, W'/8)
                 geometry.take_finer(b, match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True,
-                                                      frame_keys=keys, memo=memo))
+                                                      frame_keys=keys, memo=memo, encode=encode))
         return geometry
 
     def _encode_once(self, images: torch.Tensor, keys: Sequence[Hashable] | None, memo: FrameMemo | None

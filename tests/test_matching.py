@@ -104,7 +104,7 @@ def test_a_copy_of_the_reference_has_exactly_zero_flow(walk_window):
 # --------------------------------------------------------------------------------------------- match geometry
 
 
-def _geometry(window, images=None):
+def _geometry(window, images=None, turns: bool = False):
     from models.match_geometry import match_geometry
 
     net = CameraRayTokenNet(get_preset("small")).eval()
@@ -113,7 +113,7 @@ def _geometry(window, images=None):
     K = torch.from_numpy(np.broadcast_to(window.K, (len(imgs), 3, 3)).copy())[None]
     with torch.no_grad():
         desc = net.encoder(x.flatten(0, 1))
-    return match_geometry(desc.reshape(1, len(imgs), *desc.shape[1:]), x, K)
+        return match_geometry(desc.reshape(1, len(imgs), *desc.shape[1:]), x, K, encode=net.encode if turns else None)
 
 
 def _rot_err_deg(Ra, Rb):
@@ -133,6 +133,35 @@ def test_match_geometry_recovers_a_walk_windows_poses(walk_window):
     assert max(rot) < 0.5, rot
     assert centre.max() < 0.1, centre
     np.testing.assert_allclose(np.linalg.norm(g.centres[0].numpy(), axis=-1).max(), 1.0)  # sequence scale
+
+
+@pytest.mark.parametrize("degrees", [60.0, 135.0])
+def test_a_frame_rolled_past_what_the_descriptors_match_is_solved_turned(walk_window, degrees):
+    """The walk's last frame rolled about its optical axis (the image turned about the principal point): XFeat's
+    descriptors are not rotation invariant, so upright the pair has no solve (measured: 0 inliers at 60°, 135°;
+    36, 28.9° off, at 30°); matched with the frame turned back (``encode``), it is solved exactly (measured 0.01–0.09°
+    off), and an unrolled pair is solved the same with or without the turns."""
+    import cv2
+
+    from vo.normalize import normalize_sequence
+
+    K = walk_window.K
+    A = cv2.getRotationMatrix2D((K[0, 2], K[1, 2]), degrees, 1.0)  # u' = A u
+    S = walk_window.images.shape[1]
+    rolled = np.stack([walk_window.images[0], cv2.warpAffine(walk_window.images[5], A, (S, S))])
+    R_rolled_from_cam = np.linalg.inv(K) @ np.vstack([A, [0.0, 0.0, 1.0]]) @ K  # fx = fy: a turn about z
+    T, _ = normalize_sequence(walk_window.T_world_from_cam[[0, 5]])
+    R_true = T[1, :3, :3] @ R_rolled_from_cam.T  # R_ref_from_rolled
+    window = walk_window._replace(images=rolled)
+    assert not bool(_geometry(window).solved[0, 1])
+    g = _geometry(window, turns=True)
+    assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) >= 80
+    assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), R_true) < 0.5
+    assert np.linalg.norm(g.centres[0, 1].numpy() - T[1, :3, 3]) < 0.05
+    pair = walk_window._replace(images=walk_window.images[[0, 5]])
+    upright, turned = _geometry(pair), _geometry(pair, turns=True)
+    for name in ("R_world_from_cam", "centres", "inliers"):
+        torch.testing.assert_close(getattr(turned, name), getattr(upright, name), rtol=0, atol=0)
 
 
 def test_match_geometry_of_copies_is_the_identity(walk_window):
@@ -402,10 +431,11 @@ def test_a_sequences_memo_reuses_the_overlap_and_changes_no_solve(monkeypatch):
     n_alone = len(calls)
     memo = mg.FrameMemo()
     net.solve_geometry(*tensors(first), frame_keys=[first], memo=memo)
-    assert ("matches", (32, 32), 0, 2) in memo and ("matches", (32, 32), 4, 6) in memo
+    upright = ((32, 32), 0)  # the octave's grid and the turn (models.match_geometry.TURNS)
+    assert ("matches", upright, 0, 2) in memo and ("matches", upright, 4, 6) in memo
     memo.keep(second)
-    assert ("matches", (32, 32), 0, 2) not in memo and ("pair", (32, 32), 2, 0) not in memo  # frames 0, 2 left
-    assert ("matches", (32, 32), 4, 6) in memo  # the pair both windows hold stays
+    assert ("matches", upright, 0, 2) not in memo and ("pair", upright, 2, 0) not in memo  # frames 0, 2 left
+    assert ("matches", upright, 4, 6) in memo  # the pair both windows hold stays
     calls.clear()
     shared = net.solve_geometry(*tensors(second), frame_keys=[second], memo=memo)
     assert len(calls) < n_alone  # measured 5 of 6
