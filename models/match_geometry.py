@@ -199,6 +199,16 @@ def textured_cells(images: torch.Tensor, stride: int = XFEAT_STRIDE) -> torch.Te
     return (var.clamp_min(0).sqrt() > FLAT_CELL_STD).reshape(B, N, -1)
 
 
+def _unit_cells(descriptors: torch.Tensor) -> torch.Tensor:
+    """Descriptor maps ``(..., D, h, w)`` → unit descriptors ``(..., h·w, D)`` of the row-major cells (CPU float)."""
+    return F.normalize(descriptors.detach().float().cpu().flatten(-2).transpose(-1, -2), dim=-1)
+
+
+def _grey(images: torch.Tensor) -> np.ndarray:
+    """Images ``(..., 3, H, W)`` in [0, 1] → grey levels ``(..., H, W)`` uint8 (what Lucas–Kanade reads)."""
+    return (images.detach().float().cpu().mean(dim=-3) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
+
+
 def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels ``(M, 2)`` → normalised image coordinates ``(M, 2)`` of intrinsics ``K``."""
     return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=-1)
@@ -300,12 +310,11 @@ def turned_view(image: torch.Tensor, degrees: float, encode: Callable[[torch.Ten
     rgb = cv2.warpAffine(image.detach().float().cpu().permute(1, 2, 0).numpy(), A, (Wt, Ht), flags=cv2.INTER_LINEAR)
     inside = cv2.warpAffine(np.ones((H, W), np.float32), A, (Wt, Ht), flags=cv2.INTER_NEAREST)
     turned = torch.from_numpy(rgb).permute(2, 0, 1)[None]  # (1, 3, H', W')
-    desc = F.normalize(encode(turned)[0].float().cpu().flatten(1).T, dim=-1)  # (C, D)
+    desc = _unit_cells(encode(turned)[0])  # (C, D)
     Hc, Wc = Ht // XFEAT_STRIDE, Wt // XFEAT_STRIDE
     whole = F.avg_pool2d(torch.from_numpy(inside)[None, None], XFEAT_STRIDE).flatten() > 1 - 1e-6
     valid = textured_cells(turned[None])[0, 0] & whole
-    grey = (turned[0].mean(dim=0) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
-    return _View(desc, valid, (Hc, Wc), cell_centres_px(Hc, XFEAT_STRIDE, Wc).numpy(), grey, A)
+    return _View(desc, valid, (Hc, Wc), cell_centres_px(Hc, XFEAT_STRIDE, Wc).numpy(), _grey(turned[0]), A)
 
 
 def _refine_in(view_a: _View, view_b: _View, uv_a: np.ndarray, uv_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -383,9 +392,9 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     H, W = images.shape[-2:]
     if (Hc, Wc) != (H // XFEAT_STRIDE, W // XFEAT_STRIDE):
         raise ValueError(f"descriptor maps {Hc}×{Wc} do not match {H}×{W} images at 1/{XFEAT_STRIDE}")
-    desc = F.normalize(descriptors.detach().float().cpu().flatten(3).transpose(2, 3), dim=-1)  # (B, N, C, D)
+    desc = _unit_cells(descriptors)  # (B, N, C, D)
     valid = textured_cells(images.detach().cpu()).to(torch.bool)
-    grey = (images.detach().float().cpu().mean(dim=2) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy()
+    grey = _grey(images)
     cell_uv = cell_centres_px(Hc, XFEAT_STRIDE, Wc).numpy()
     Ks = K.detach().double().cpu().numpy()
     R_out = np.tile(np.eye(3), (B, N, 1, 1))
