@@ -19,27 +19,30 @@ already computed:
 4. the scale of each frame's translation from the triangulated depths of the reference cells it shares with the
    frame of widest baseline (the median ratio), then the sequence normalisation: the farthest centre at 1.
 
-A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it
-best: PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation
-composed); so is a well-seen frame when that path is 1.5× stronger at both links and disagrees with its direct
-solve by more than 3° (a solve can be ill-conditioned on a hundred inliers); where it agrees, the frame keeps its
-direct solve, but other frames are registered through its located pose, which fits the 3-D reference points. Frames
-still without a pose (an orbit's far side, out of the reference's sight) are registered one by one through the
-frames that have one: a registered frame's cells triangulated against its best registered partner, tracked into the
-frame, PnP (with no well-seen frame, a direct solve of at least 40 inliers seeds this, except at a finer
-octave). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent solve
-(composed through a registered frame) agrees within 3°, or with at least 40 inliers (not at a finer octave, whose
-more cells give a chance solution more inliers): on wide baselines a few dozen inliers are often a wrong solution
-(kitti_seq1's evaluation windows had 16–110° errors from 12–38 inliers). Frames the reference's side of the
-window cannot reach but that see each other (an orbit's far side, across a gap wider than the cells match) form a
-component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown by the same
-registration, it keeps its frames' mutual rotations, and the pose head places it against the reference by the
-predicted rays (:meth:`MatchGeometry.rotations`). Frames whose solve fails (or whose centre has no scale),
-components included, keep the classical conversion of the predicted rays for their centre (and, outside a
-component, for their rotation), and the estimator marks them unreliable. Everything runs in float64 on the CPU
-without gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of the
-whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the
-path, kitti_seq1's from 0.18 % to 0.50 %.)
+A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it best:
+PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation composed); so
+is a well-seen frame when that path is 1.5× stronger at both links and disagrees with its direct solve by more than
+3° (a solve can be ill-conditioned on a hundred inliers); where it agrees, the frame keeps its direct solve, but
+other frames are registered through its located pose, which fits the 3-D reference points. Frames still without a
+pose (an orbit's far side, out of the reference's sight) are registered one by one through the frames that have one:
+a registered frame's cells triangulated against its best registered partner, tracked into the frame, PnP (with no
+well-seen frame, a direct solve of at least 40 inliers seeds this, except at a finer octave, where it must be
+confirmed as below). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent
+solve (composed through a registered frame) agrees within 3°, or with at least 40 inliers (not at a finer octave,
+whose more cells give a chance solution more inliers): on wide baselines a few dozen inliers are often a wrong
+solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38 inliers). At a finer octave the same pair's
+solve at the coarser one is a second solve too: their cells differ, and mostly so do their chance solutions
+(new_tsukuba's (5, 61): 23 inliers 2.9° off at 512², 41 inliers 0.4° off at 1024²; kitti_seq1's lone weak solves
+6–101° off were 14–101° apart across octaves, though ngp_fox's (52, 7) was 51.8° and 51.5° off at both). Frames the
+reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
+the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
+by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
+by the predicted rays (:meth:`MatchGeometry.rotations`). Frames whose solve fails (or whose centre has no scale),
+components included, keep the classical conversion of the predicted rays for their centre (and, outside a component,
+for their rotation), and the estimator marks them unreliable. Everything runs in float64 on the CPU without
+gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of the whole window
+on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's
+from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
@@ -114,8 +117,11 @@ class MatchGeometry:
     scaled: torch.Tensor  # (B, N) bool: the centre was solved too (zero where no translation is observable)
     inliers: torch.Tensor  # (B, N) int64 inlier matches per frame
     component: torch.Tensor  # (B, N) int64: 0 the reference's side, k ≥ 1 the k-th component out of its sight, -1 none
+    # (B, N, N, 3, 3) float64: R_j_from_i of every pair (i, j) the solve fitted, kept or not (NaN elsewhere), for
+    # the next finer octave to confirm its weak solves by (``match_geometry(coarse_R_pair=…)``)
+    R_pair: torch.Tensor
 
-    FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component")
+    FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component", "R_pair")
 
     @property
     def determined(self) -> torch.Tensor:
@@ -371,7 +377,8 @@ def _solve_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 @torch.no_grad()
 def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Tensor, confirm_weak: bool = False,
                    frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None,
-                   encode: Callable[[torch.Tensor], torch.Tensor] | None = None) -> MatchGeometry:
+                   encode: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                   coarse_R_pair: torch.Tensor | None = None) -> MatchGeometry:
     """The robust geometry of B windows (see the module docstring).
 
     ``descriptors`` (B, N, D, H/8, W/8) pretrained descriptor maps, ``images`` (B, N, 3, H, W) in [0, 1] (any
@@ -385,6 +392,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     ``encode`` ((1, 3, H', W') in [0, 1] → (1, D, H'/8, W'/8), the encoder that gave ``descriptors``) lets a pair
     that the upright descriptors barely match be matched with one frame turned in its plane (:data:`TURNS`);
     None: upright only.
+    ``coarse_R_pair`` (B, N, N, 3, 3): the same frames' pair solves at the next coarser octave
+    (:attr:`MatchGeometry.R_pair`). A weak solve that the coarser octave's solve of the same pair agrees with
+    (:data:`CONFIRM_DEG`) is confirmed: a frame's direct one is kept and may seed the registration, and a frame
+    still without a pose takes its rotation composed through a registered frame of a confirmed pair. The two
+    octaves' cells differ, and so, mostly, do their chance solutions.
     """
     if (frame_keys is None) != (memo is None):
         raise ValueError("frame_keys and memo go together")
@@ -404,6 +416,8 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     scaled = solved.copy()
     inliers = np.zeros((B, N), np.int64)
     component = np.full((B, N), -1, np.int64)
+    R_pair = np.full((B, N, N, 3, 3), np.nan)
+    coarse = None if coarse_R_pair is None else coarse_R_pair.detach().double().cpu().numpy()
     for b in range(B):
 
         keys = list(range(N)) if frame_keys is None else list(frame_keys[b])
@@ -476,9 +490,19 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             """Points of frame j found in frame i from seeds, under the pair's :func:`turn`."""
             return refine_at(j, i, turn(j, i), uv_j, seed_i)
 
-        def pair(i: int, j: int) -> _PairFit | None:
+        def pair(i: int, j: int, b: int = b) -> _PairFit | None:
             """Frame i against frame j under the pair's :func:`turn`."""
-            return pair_at(i, j, turn(j, i))
+            fit = pair_at(i, j, turn(j, i))
+            if fit is not None:
+                R_pair[b, i, j] = fit.R
+            return fit
+
+        def confirmed(i: int, j: int, fit: _PairFit, b: int = b) -> bool:
+            """Whether the coarser octave's solve of the pair (i, j), either way round, agrees with ``fit``'s."""
+            if coarse is None:
+                return False
+            R = coarse[b, i, j] if np.isfinite(coarse[b, i, j]).all() else coarse[b, j, i].T
+            return bool(np.isfinite(R).all()) and _agree(fit.R, R)
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
         # Scales: each moving frame's depths of the reference cells against those of the widest baseline.
@@ -541,9 +565,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # that have one: each registered frame's cells triangulated against its best partner, then PnP.
         registered = [0] + [i for i in range(1, N) if i in located_ids or i in scale]  # scale: well-seen only
         # No frame is well seen: the best-seen moving one fixes the window's scale, except at a finer octave, where
-        # it is a lone weak solve too (kitti_seq1's (30, 11, 10) at 1024²: a seed of 48 inliers 31° off).
-        if len(registered) == 1 and not confirm_weak:
-            seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= TRUST_INLIERS]
+        # it is a lone weak solve too (kitti_seq1's (30, 11, 10) at 1024²: a seed of 48 inliers 31° off) unless the
+        # coarser octave confirms it.
+        if len(registered) == 1:
+            seeds = [i for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX
+                     and (confirmed(i, 0, ft) or (not confirm_weak and ft.inliers >= TRUST_INLIERS))]
             if seeds:
                 k = max(seeds, key=lambda i: fits[i].inliers)
                 c_out[b, k], scaled[b, k] = fits[k].t, True
@@ -559,21 +585,29 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 registered.append(i)
         # A weak rotation (no registration located the frame) is kept only when two independent solves agree:
         # few inliers on a wide baseline are often a wrong solution. The candidates are the direct solve and those
-        # composed through each registered frame; with no agreeing pair, the best-seen one if it has at least
-        # TRUST_INLIERS (and ``confirm_weak`` is off), else the rays' conversion.
+        # composed through each registered frame; the best-seen one the coarser octave confirms, else the best-seen
+        # of an agreeing pair; with none, the best-seen one if it has at least TRUST_INLIERS (and ``confirm_weak``
+        # is off), else the rays' conversion. A frame with no solve takes a confirmed candidate only.
         for i in range(1, N):
-            if i in registered or not solved[b, i] or inliers[b, i] >= CHAIN_BELOW:
+            if i in registered or inliers[b, i] >= CHAIN_BELOW or (not solved[b, i] and coarse is None):
                 continue
-            candidates = [(fits[i].inliers, fits[i].R, True)] if i in fits else []
-            for j in registered:
-                if j != 0 and (fit := pair(i, j)) is not None:
-                    candidates.append((fit.inliers, R_reg[j] @ fit.R, False))  # R_ref_from_i via j
-            agreed = agreed_rotation(candidates, alone=None if confirm_weak else TRUST_INLIERS)
+            candidates, sure = [], []
+            for j in [0] + registered[1:]:
+                fit = fits.get(i) if j == 0 else pair(i, j)
+                if fit is not None:
+                    cand = (fit.inliers, R_reg[j] @ fit.R, j == 0)  # R_ref_from_i, direct or via j
+                    candidates.append(cand)
+                    if confirmed(i, j, fit):
+                        sure.append(cand)
+            if not solved[b, i] and not sure:
+                continue
+            agreed = max(sure, key=lambda cand: cand[0]) if sure else agreed_rotation(
+                candidates, alone=None if confirm_weak else TRUST_INLIERS)
             if agreed is None:
                 R_out[b, i], c_out[b, i] = np.eye(3), 0.0
                 solved[b, i] = scaled[b, i] = False
                 continue
-            R_out[b, i], inliers[b, i] = agreed[1], agreed[0]
+            R_out[b, i], inliers[b, i], solved[b, i] = agreed[1], agreed[0], True
             if not agreed[2]:  # composed: the direct solve's centre is not this rotation's
                 c_out[b, i], scaled[b, i] = 0.0, False
         component[b, solved[b]] = 0
@@ -585,7 +619,8 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         if extent > 0:
             c_out[b] /= extent
     return MatchGeometry(torch.from_numpy(R_out), torch.from_numpy(c_out), torch.from_numpy(solved),
-                         torch.from_numpy(scaled), torch.from_numpy(inliers), torch.from_numpy(component))
+                         torch.from_numpy(scaled), torch.from_numpy(inliers), torch.from_numpy(component),
+                         torch.from_numpy(R_pair))
 
 
 def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.ndarray, Ks: np.ndarray

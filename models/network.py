@@ -194,19 +194,21 @@ class CameraRayTokenNet(nn.Module):
 
         ``finer(level)`` gives the same frames ``level`` octaves finer (``FINER_PIXELS ** level`` times the pixels,
         ``models.match_geometry``), ``(images (B, N, 3, H', W'), K (B, N, 3, 3))``; it is called only while a
-        window has frames that are not strong (:attr:`MatchGeometry.trusted`: unsolved, or solved on few inliers,
-        as a wide baseline has few matches between 8×8 cells), for up to ``octaves`` levels (0: never). Such a
-        window is solved again on them, its weak frames kept only where a second solve agrees (``confirm_weak``),
-        and that solve is taken when it determines more frames (or all), more of them strong
-        (:meth:`MatchGeometry.take_finer`): more cells give a chance solution more inliers. ``frame_keys`` and
-        ``memo`` (:class:`FrameMemo`) keep the finer frames' descriptors and every pair's matches and solve for
-        the next windows of a sequence. ``turns``: a pair the upright descriptors barely match is matched again with
-        one frame turned in its plane (``models.match_geometry.TURNS``)."""
+        window has frames that are not strong (:attr:`MatchGeometry.trusted`: unsolved, or solved on few
+        inliers, as a wide baseline has few matches between 8×8 cells), for up to ``octaves`` levels (0: never).
+        Such a window is solved again on them, its weak frames kept only where a second solve agrees
+        (``confirm_weak``; the same pair's solve at the octave before counts as one), and that solve is taken
+        when it determines more frames (or all), more of them strong (:meth:`MatchGeometry.take_finer`): more
+        cells give a chance solution more inliers. ``frame_keys`` and ``memo`` (:class:`FrameMemo`) keep the
+        finer frames' descriptors and every pair's matches and solve for the next windows of a sequence.
+        ``turns``: a pair the upright descriptors barely match is matched again with one frame turned in its
+        plane (``models.match_geometry.TURNS``)."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         encode = (lambda x: self.encode(x.to(images.device))) if turns else None  # turned frames (models.match_geometry)
         geometry = match_geometry(feats.reshape(B, N, *feats.shape[1:]), images, K, frame_keys=frame_keys, memo=memo,
                                   encode=encode)
+        coarse_R_pair = geometry.R_pair.clone()  # each window's pair solves at the last octave it was solved at
         for level in range(1, octaves + 1 if finer is not None else 1):
             retry = torch.nonzero(geometry.trusted.sum(dim=1) < N).flatten().tolist()
             if not retry:
@@ -216,8 +218,10 @@ class CameraRayTokenNet(nn.Module):
                 frames = fine_images[b:b + 1]
                 keys = None if frame_keys is None else frame_keys[b:b + 1]
                 feats = self._encode_once(frames[0], None if keys is None else keys[0], memo)  # (N, 64, H'/8, W'/8)
-                geometry.take_finer(b, match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True,
-                                                      frame_keys=keys, memo=memo, encode=encode))
+                fine = match_geometry(feats[None], frames, fine_K[b:b + 1], confirm_weak=True, frame_keys=keys,
+                                      memo=memo, encode=encode, coarse_R_pair=coarse_R_pair[b:b + 1])
+                coarse_R_pair[b] = fine.R_pair[0]
+                geometry.take_finer(b, fine)
         return geometry
 
     def _encode_once(self, images: torch.Tensor, keys: Sequence[Hashable] | None, memo: FrameMemo | None

@@ -264,7 +264,7 @@ def test_a_component_is_turned_onto_the_rays_as_one():
     R_rays[0, 2:] = A @ R_geo[0, 2:]
     g = MatchGeometry(R_geo, torch.zeros(1, 4, 3), torch.tensor([[True, False, False, False]]),
                       torch.tensor([[True, False, False, False]]), torch.zeros(1, 4, dtype=torch.int64),
-                      torch.tensor([[0, -1, 1, 1]]))
+                      torch.tensor([[0, -1, 1, 1]]), torch.full((1, 4, 4, 3, 3), float("nan"), dtype=torch.float64))
     R = g.rotations(R_rays)
     torch.testing.assert_close(R[0, 0], R_geo[0, 0], rtol=0, atol=0)
     torch.testing.assert_close(R[0, 1], R_rays[0, 1], rtol=0, atol=0)
@@ -283,8 +283,10 @@ def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_stro
 
     def geometry(solved, inliers, component):
         R = torch.from_numpy(np.stack([so3_exp(rng.normal(size=3)) for _ in solved]))[None]
-        return MatchGeometry(R, torch.from_numpy(rng.normal(size=(1, len(solved), 3))), torch.tensor([solved]),
-                             torch.tensor([solved]), torch.tensor([inliers]), torch.tensor([component]))
+        N = len(solved)
+        return MatchGeometry(R, torch.from_numpy(rng.normal(size=(1, N, 3))), torch.tensor([solved]),
+                             torch.tensor([solved]), torch.tensor([inliers]), torch.tensor([component]),
+                             torch.from_numpy(rng.normal(size=(1, N, N, 3, 3))))
 
     coarse = geometry([True, True, False, False], [0, 2 * CHAIN_BELOW, 0, 0], [0, 0, -1, -1])
     before = {name: getattr(coarse, name).clone() for name in MatchGeometry.FIELDS}
@@ -388,6 +390,57 @@ def test_a_walk_set_the_first_octave_leaves_open_is_determined_whole_two_octaves
     g = net.solve_geometry(*frames(0), finer=frames)
     assert g.determined.all() and int(g.inliers[0, 2]) < CHAIN_BELOW
     assert max(_rot_err_deg(g.R_world_from_cam[0, k].numpy(), T[k, :3, :3]) for k in (1, 2)) < 1.0
+
+
+def test_a_weak_solve_at_a_finer_octave_is_kept_when_the_coarser_octave_agrees(monkeypatch):
+    """A hand-held walk's frames 8 and 15 (a 31.8° turn) at 512²: a direct solve on 51 inliers, 1.2° off, too few to
+    keep alone at a finer octave. Given the coarser octave's solve of the pair (``coarse_R_pair``, either way
+    round) within CONFIRM_DEG of it, the frame keeps it (and seeds the window's scale); 2·CONFIRM_DEG away, or
+    with none, it is left to the rays. ``solve_geometry`` hands each octave's pair solves to the next."""
+    from models.match_geometry import CHAIN_BELOW, CONFIRM_DEG, match_geometry
+    from vo.geometry import so3_exp
+
+    T, frames = _walk_octaves([8, 15])
+    R_true = T[1, :3, :3]  # R_0_from_1
+    assert 30.0 < _rot_err_deg(np.eye(3), R_true) < 34.0
+    net = CameraRayTokenNet(get_preset("small")).eval()
+    x, K = frames(1)
+
+    def solve(R_coarse, flip=False):
+        coarse = None
+        if R_coarse is not None:
+            coarse = torch.full((1, 2, 2, 3, 3), float("nan"), dtype=torch.float64)
+            if flip:
+                coarse[0, 0, 1] = torch.from_numpy(R_coarse.T.copy())  # R_1_from_0: the pair the other way round
+            else:
+                coarse[0, 1, 0] = torch.from_numpy(R_coarse.copy())
+        desc = net.encode(x.flatten(0, 1))
+        return match_geometry(desc.reshape(1, 2, *desc.shape[1:]), x, K, confirm_weak=True, coarse_R_pair=coarse)
+
+    alone = solve(None)
+    assert not bool(alone.solved[0, 1])
+    R_fit = alone.R_pair[0, 1, 0].numpy()  # the direct solve, kept or not
+    assert _rot_err_deg(R_fit, R_true) < 2.0  # measured 1.2°
+    off = R_true @ so3_exp(np.array([np.deg2rad(2 * CONFIRM_DEG), 0.0, 0.0]))
+    assert not bool(solve(off).solved[0, 1])
+    for flip in (False, True):
+        g = solve(R_true, flip)
+        assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) < CHAIN_BELOW
+        assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), R_true) < 2.0
+    import models.network
+
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append((kwargs.get("coarse_R_pair"), match_geometry(*args, **kwargs)))
+        return calls[-1][1]
+
+    monkeypatch.setattr(models.network, "match_geometry", spy)
+    net.solve_geometry(*frames(0), finer=lambda level: frames(1))  # both finer levels given the 512² frames
+    assert len(calls) == 3 and calls[0][0] is None
+    assert torch.allclose(calls[1][0], calls[0][1].R_pair, equal_nan=True)
+    assert torch.allclose(calls[2][0], calls[1][1].R_pair, equal_nan=True)  # the weak 512² solve, handed on
+    assert bool(calls[2][1].solved[0, 1])  # and confirmed by the same solve at the next level
 
 
 def test_a_weak_solve_is_kept_only_when_a_second_one_agrees():

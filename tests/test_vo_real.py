@@ -84,6 +84,18 @@ def test_a_finer_octave_keeps_no_chance_solve_on_a_wide_kitti_window(vo_data, ro
     assert max(errors) < 5.0, errors
 
 
+def test_a_weak_solve_two_octaves_agree_on_registers_a_new_tsukuba_set(vo_data):
+    """new_tsukuba's evaluation set (5, 61, 88): frame 61 is 24.6° from the reference, 88 is 33.3° from 61 and
+    shares too little of the reference's view for a solve. Frame 61's solve is weak at every octave (12, 23 and
+    41 inliers, 3.3°, 2.9° and 0.4° off), so a finer octave left it, and 88 with it, to the rays. The 1024² solve
+    agrees with the 512² one within CONFIRM_DEG: 61 is kept and fixes the scale, and 88 takes its rotation through
+    61 (77 inliers, confirmed the same way), so every frame ends within 1° (measured 0.4° and 0.4°)."""
+    model, frames, truth = _real_window(vo_data, "seq:new_tsukuba", (5, 61, 88))
+    g = model.solve_geometry(*frames(0), finer=frames)
+    assert g.solved[0].all() and bool(g.scaled[0, 1]), g.solved
+    assert max(_rotation_errors_deg(g, truth)) < 1.0, _rotation_errors_deg(g, truth)
+
+
 FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
 
 
