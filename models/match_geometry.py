@@ -783,3 +783,62 @@ def _pnp(uv: np.ndarray, X_ref: np.ndarray, K: np.ndarray, size: tuple[int, int]
     R = T[:3, :3].T
     return R, -R @ T[:3, 3], int(fit.inliers.sum()), fit.inliers
 
+
+
+def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torch.Tensor, matcher) -> list[int]:
+    """Window ``b``'s frames the cells left unsolved joined to its solved side through sparse matches:
+    ``matcher`` (:class:`vo.frontend.xfeat.LighterGlueMatcher`) on ``images`` (N, 3, H, W) in [0, 1] with ``K``
+    (N, 3, 3) in their pixels. Each unsolved frame's candidates are its solves against the solved frames, composed
+    to the reference; the one kept is :func:`agreed_rotation`'s (two agreeing within :data:`CONFIRM_DEG`, else
+    one of at least :data:`CHAIN_BELOW` inliers), and the frame with the best-seen kept candidate joins first, so
+    frames join along the strongest links and later ones may be solved through them. A joined frame takes the
+    rotation, not a centre (the rays give it); a frame of a component brings its component's mutual rotations
+    along. Updates ``geometry`` in place; returns the joined frames in the order joined.
+
+    Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
+    both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
+    LighterGlue's solves come within 15° on 17 of 30 pairs, the cells' on 11, SIFT's on 9. Its solves of a few
+    dozen inliers are often wrong (ngp_fox: 38–84 inliers 43–107° off), hence the house's rule for weak solves."""
+    solved = geometry.solved[b].numpy().copy()
+    if solved.all():
+        return []
+    grey, Ks = _grey(images), K.detach().double().cpu().numpy()
+    size = tuple(grey.shape[-2:])
+    feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    links: dict[tuple[int, int], _PairFit | None] = {}
+
+    def link(i: int, j: int) -> _PairFit | None:
+        """Frame i against frame j on the sparse matches (R = R_j_from_i)."""
+        if (i, j) not in links:
+            for k in (i, j):
+                if k not in feats:
+                    feats[k] = matcher.features(grey[k])
+            uv_j, uv_i = matcher.match(feats[j], feats[i], size, size)
+            links[i, j] = _solve_pair(uv_i, uv_j, Ks[i], Ks[j], np.arange(len(uv_j)))
+        return links[i, j]
+
+    R = geometry.R_world_from_cam[b].numpy().copy()
+    component = geometry.component[b].numpy().copy()
+    R_component = R.copy()  # a component's frames: R_anchor_from_cam
+    joined: list[int] = []
+    while not solved.all():
+        kept = {}
+        for i in np.flatnonzero(~solved).tolist():
+            candidates = [(fit.inliers, R[j] @ fit.R, j == 0) for j in np.flatnonzero(solved).tolist()
+                          if (fit := link(i, j)) is not None]  # R_ref_from_i = R_ref_from_j · R_j_from_i
+            if (agreed := agreed_rotation(candidates, alone=CHAIN_BELOW)) is not None:
+                kept[i] = agreed
+        if not kept:
+            break
+        i = max(kept, key=lambda k: kept[k][0])
+        n, R_i, _ = kept[i]
+        mates = [i] if component[i] < 1 else np.flatnonzero((component == component[i]) & ~solved).tolist()
+        for m in mates:
+            R[m] = R_i @ R_component[i].T @ R_component[m]
+            geometry.R_world_from_cam[b, m] = torch.from_numpy(R[m])
+            geometry.centres[b, m] = 0.0
+            geometry.solved[b, m], geometry.scaled[b, m], geometry.component[b, m] = True, False, 0
+            solved[m] = True
+            joined.append(m)
+        geometry.inliers[b, i] = n
+    return joined

@@ -23,7 +23,7 @@ from models.config import ModelConfig, PoseGeometry
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
-from models.match_geometry import FINER_OCTAVES, FrameMemo, MatchGeometry, match_geometry
+from models.match_geometry import FINER_OCTAVES, FrameMemo, MatchGeometry, join_unsolved, match_geometry
 from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
@@ -87,6 +87,7 @@ class CameraRayTokenNet(nn.Module):
         self.render_head = RenderHead(cfg.render, cfg.dit.hidden) if cfg.render_head else None
         uv = torch.as_tensor(patch_centres_px(cfg.grid_size, cfg.image_size, cfg.image_size), dtype=torch.float32)
         self.register_buffer("patch_uv", uv, persistent=False)  # (P, 2) pixel centres of the patches
+        self._sparse_matcher = None  # LighterGlue for the frames the cells leave unsolved, loaded when first needed
 
     # ------------------------------------------------------------------------------------------ forward
 
@@ -188,7 +189,7 @@ class CameraRayTokenNet(nn.Module):
     def solve_geometry(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None,
                        finer: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
                        frame_keys: Sequence[Sequence[Hashable]] | None = None, memo: FrameMemo | None = None,
-                       octaves: int = FINER_OCTAVES, turns: bool = True) -> MatchGeometry:
+                       octaves: int = FINER_OCTAVES, turns: bool = True, sparse: bool = True) -> MatchGeometry:
         """The robust match geometry of B windows of frames at any aspect: ``images`` (B, N, 3, H, W) in [0, 1]
         with H and W multiples of 8, ``K`` (B, N, 3, 3) in their pixels; ``features`` = :meth:`encode` of them.
 
@@ -202,7 +203,9 @@ class CameraRayTokenNet(nn.Module):
         cells give a chance solution more inliers. ``frame_keys`` and ``memo`` (:class:`FrameMemo`) keep the
         finer frames' descriptors and every pair's matches and solve for the next windows of a sequence.
         ``turns``: a pair the upright descriptors barely match is matched again with one frame turned in its
-        plane (``models.match_geometry.TURNS``)."""
+        plane (``models.match_geometry.TURNS``). ``sparse``: frames still unsolved after the last octave are
+        joined through LighterGlue's matches on the first finer octave's frames (:func:`join_unsolved`; not
+        without ``finer``)."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         encode = (lambda x: self.encode(x.to(images.device))) if turns else None  # turned frames (models.match_geometry)
@@ -222,6 +225,17 @@ class CameraRayTokenNet(nn.Module):
                                       memo=memo, encode=encode, coarse_R_pair=coarse_R_pair[b:b + 1])
                 coarse_R_pair[b] = fine.R_pair[0]
                 geometry.take_finer(b, fine)
+        # The sparse matches need the pixels: only where the finer frames are given.
+        unsolved = (torch.nonzero(~geometry.solved.all(dim=1)).flatten().tolist()
+                    if sparse and finer is not None and octaves >= 1 else [])
+        if unsolved:
+            frames, frames_K = finer(1)
+            if self._sparse_matcher is None:
+                from vo.frontend.xfeat import LighterGlueMatcher
+
+                self._sparse_matcher = LighterGlueMatcher()
+            for b in unsolved:
+                join_unsolved(geometry, b, frames[b], frames_K[b], self._sparse_matcher)
         return geometry
 
     def _encode_once(self, images: torch.Tensor, keys: Sequence[Hashable] | None, memo: FrameMemo | None

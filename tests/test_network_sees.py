@@ -238,10 +238,11 @@ def test_a_window_with_an_unsolved_frame_is_solved_again_finer_as_often_as_asked
 
     monkeypatch.setattr(model, "solve_geometry", spy)
     est = NetworkWindowEstimator(model, finer_octaves=octaves).estimate(frames)
-    # The 320×240 frames at 256² pixels are 296×224 at their own aspect; each octave has 4× the pixels.
-    assert [lv for lv, _ in levels] == list(range(1, octaves + 1))
-    assert [h * w for _, (h, w) in levels] == pytest.approx([4 ** lv * 296 * 224 for lv in range(1, octaves + 1)],
-                                                            rel=0.05)
+    # The 320×240 frames at 256² pixels are 296×224 at their own aspect; each octave has 4× the pixels. The
+    # frame still unsolved after them is tried once more on the first finer octave's (the sparse join).
+    asked = list(range(1, octaves + 1)) + [1] * (octaves > 0)
+    assert [lv for lv, _ in levels] == asked
+    assert [h * w for _, (h, w) in levels] == pytest.approx([4 ** lv * 296 * 224 for lv in asked], rel=0.05)
     assert est.reliable.tolist() == [True] * 5 + [False] + [True] * 2
     with pytest.raises(ValueError, match="finer_octaves must be ≥ 0"):
         NetworkWindowEstimator(model, finer_octaves=-1)
