@@ -791,9 +791,10 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     (N, 3, 3) in their pixels. Each unsolved frame's candidates are its solves against the solved frames, composed
     to the reference; the one kept is :func:`agreed_rotation`'s (two agreeing within :data:`CONFIRM_DEG`, else
     one of at least :data:`CHAIN_BELOW` inliers), and the frame with the best-seen kept candidate joins first, so
-    frames join along the strongest links and later ones may be solved through them. A joined frame takes the
-    rotation, not a centre (the rays give it); a frame of a component brings its component's mutual rotations
-    along. Updates ``geometry`` in place; returns the joined frames in the order joined.
+    frames join along the strongest links and later ones may be solved through them. A frame of a component
+    brings its component's mutual rotations along. A joined frame whose own solve against the reference agrees
+    with its rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`).
+    Updates ``geometry`` in place; returns the joined frames in the order joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
     both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
@@ -808,13 +809,13 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     links: dict[tuple[int, int], _PairFit | None] = {}
 
     def link(i: int, j: int) -> _PairFit | None:
-        """Frame i against frame j on the sparse matches (R = R_j_from_i)."""
+        """Frame i against frame j on the sparse matches (R = R_j_from_i; depths keyed by j's keypoints)."""
         if (i, j) not in links:
             for k in (i, j):
                 if k not in feats:
                     feats[k] = matcher.features(grey[k])
-            uv_j, uv_i = matcher.match(feats[j], feats[i], size, size)
-            links[i, j] = _solve_pair(uv_i, uv_j, Ks[i], Ks[j], np.arange(len(uv_j)))
+            pairs = matcher.match(feats[j], feats[i], size, size)  # [keypoint of j, keypoint of i]
+            links[i, j] = _solve_pair(feats[i][0][pairs[:, 1]], feats[j][0][pairs[:, 0]], Ks[i], Ks[j], pairs[:, 0])
         return links[i, j]
 
     R = geometry.R_world_from_cam[b].numpy().copy()
@@ -841,4 +842,43 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
             solved[m] = True
             joined.append(m)
         geometry.inliers[b, i] = n
+    direct = {i: fit for i in joined if (fit := link(i, 0)) is not None and _agree(fit.R, R[i])}
+    _sparse_centres(geometry, b, direct, link)
     return joined
+
+
+def _sparse_centres(geometry: MatchGeometry, b: int, direct: dict[int, _PairFit], link) -> None:
+    """The centres of window ``b``'s joined frames from their sparse solves against the reference, ``direct``
+    (frame → :class:`_PairFit`, depths keyed by the reference's keypoints), in the window's units: each frame's
+    depths of the reference keypoints against those of a scaled frame's own sparse solve (``link(k, 0)``; the
+    median ratio over at least :data:`MIN_SHARED_DEPTHS`), or, where no frame but the reference is scaled, against
+    those of the joined frame of widest baseline; then the window normalised again (the farthest centre at 1). A
+    joined frame without parallax stays at the reference."""
+    scaled = geometry.scaled[b].numpy().copy()
+    centres = geometry.centres[b].numpy().copy()
+    still = [i for i, fit in direct.items() if fit.parallax < MIN_PARALLAX_PX]
+    moving = {i: fit for i, fit in direct.items() if fit.parallax >= MIN_PARALLAX_PX}
+    # References of scale: (sparse depths, their scale into window units) of the scaled frames that moved and
+    # whose sparse solve agrees with their rotation.
+    refs = []
+    for k in range(1, len(scaled)):
+        unit = float(np.linalg.norm(centres[k]))
+        if scaled[k] and k not in direct and unit > 0 and (fit := link(k, 0)) is not None \
+                and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, geometry.R_world_from_cam[b, k].numpy()):
+            refs.append((fit.depths, unit))
+    if not refs and moving:  # the window's scale is free: the widest joined baseline sets it
+        anchor = max(moving, key=lambda i: moving[i].parallax)
+        refs = [(moving[anchor].depths, 1.0)]
+    for i, fit in moving.items():
+        best = None
+        for depths, unit in refs:
+            ratios = [depths[p] / z for p, z in fit.depths.items() if p in depths and z > 0]
+            if len(ratios) >= MIN_SHARED_DEPTHS and (best is None or len(ratios) > best[0]):
+                best = (len(ratios), unit * float(np.median(ratios)))
+        if best is not None:
+            centres[i], scaled[i] = fit.t * best[1], True
+    for i in still:
+        centres[i], scaled[i] = 0.0, True
+    extent = np.linalg.norm(centres, axis=-1).max()
+    geometry.centres[b] = torch.from_numpy(centres / extent if extent > 0 else centres)
+    geometry.scaled[b] = torch.from_numpy(scaled)

@@ -516,23 +516,51 @@ def _window_tensors(window, images=None):
 
 def test_an_unsolved_frame_joins_through_the_sparse_matches(walk_window, lighterglue):
     """The walk's last frame, which the cells are made to leave unsolved: LighterGlue's solves against the five
-    solved frames agree, so it takes their rotation (the truth's 3.9° turn within 1.5°) and no centre; the solved
-    frames are untouched."""
+    solved frames agree, so it takes their rotation (the truth's 3.9° turn within 1.5°), and its solve against the
+    reference, scaled by the other frames' sparse depths of the same keypoints, its centre (within 0.05 of the
+    truth, the farthest centre at 1); the other frames keep their solves."""
     from models.match_geometry import join_unsolved
     from vo.normalize import normalize_sequence
 
     g = _geometry(walk_window)
-    before = g.R_world_from_cam.clone()
+    before_R, before_c = g.R_world_from_cam.clone(), g.centres.clone()
     g.solved[0, 5], g.scaled[0, 5] = False, False
     g.R_world_from_cam[0, 5], g.centres[0, 5] = torch.eye(3, dtype=torch.float64), 0.0
     assert join_unsolved(g, 0, *_window_tensors(walk_window), lighterglue) == [5]
     T, _ = normalize_sequence(walk_window.T_world_from_cam)
-    assert bool(g.solved[0].all()) and not bool(g.scaled[0, 5]) and float(g.centres[0, 5].abs().max()) == 0.0
+    assert bool(g.determined[0].all()) and int(g.inliers[0, 5]) >= 40
     error = _rot_err_deg(g.R_world_from_cam[0, 5].numpy(), T[5, :3, :3])
     assert error < 1.5, error  # measured 0.12° on 753 inliers
     assert _rot_err_deg(np.eye(3), T[5, :3, :3]) > 3.5  # the frame does turn (3.9°)
-    torch.testing.assert_close(g.R_world_from_cam[0, :5], before[0, :5], rtol=0, atol=0)
-    assert int(g.inliers[0, 5]) >= 40
+    centre = np.linalg.norm(g.centres[0].numpy() - T[:, :3, 3], axis=-1)
+    assert centre.max() < 0.05, centre  # measured 0.003 (the cells alike: 0.003)
+    torch.testing.assert_close(g.R_world_from_cam[0, :5], before_R[0, :5], rtol=0, atol=0)
+    # The window normalised again: the cells' centres keep their ratios.
+    k = int(np.argmax(np.linalg.norm(before_c[0, :5].numpy(), axis=-1)))
+    torch.testing.assert_close(g.centres[0, :5] / g.centres[0, k].norm(), before_c[0, :5] / before_c[0, k].norm())
+
+
+def test_a_window_the_cells_leave_to_the_reference_alone_joins_whole(lighterglue):
+    """A 512² walk window turning 5–41° (the first finer octave, where the join runs), every frame but the
+    reference made unsolved: the best-seen frame joins alone (at least CHAIN_BELOW inliers), the rest through it
+    and the reference, and the widest joined baseline sets the window's free scale: every rotation within 0.5°
+    and every centre within 0.02 of the truth, the farthest at 1 (measured 0.1° and 0.006)."""
+    from models.match_geometry import join_unsolved
+    from vo.normalize import normalize_sequence
+    from vo.synth import sample_window
+
+    window = sample_window(7, "trajectory", n_frames=4, size=512, stride_range=(10, 10))
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert max(_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in range(1, 4)) > 40.0
+    g = _geometry(window)
+    g.solved[0, 1:], g.scaled[0, 1:] = False, False
+    g.R_world_from_cam[0, 1:], g.centres[0, 1:] = torch.eye(3, dtype=torch.float64), 0.0
+    assert sorted(join_unsolved(g, 0, *_window_tensors(window), lighterglue)) == [1, 2, 3]
+    assert bool(g.determined[0].all())
+    errors = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 4)]
+    assert max(errors) < 0.5, errors
+    centre = np.linalg.norm(g.centres[0].numpy() - T[:, :3, 3], axis=-1)
+    assert centre.max() < 0.02, centre
 
 
 def test_a_frame_of_another_scene_joins_nothing(walk_window, lighterglue):

@@ -100,15 +100,20 @@ def test_a_weak_solve_two_octaves_agree_on_registers_a_new_tsukuba_set(vo_data):
 def test_a_frame_the_cells_leave_unsolved_joins_through_the_sparse_matches_on_ngp_fox(vo_data):
     """ngp_fox's evaluation set (30, 29, 13): the cells solve frame 29 (333 inliers, 0.4° off) but not frame 13,
     31.6° round from the reference, at any octave. LighterGlue on the 512² frames solves it against both on
-    hundreds of inliers, the two agreeing, so it joins with its rotation and no centre, within 2° of the truth
-    (measured 0.6° on 400 inliers)."""
+    hundreds of inliers, the two agreeing, so it joins within 2° of the truth (measured 0.6° on 400 inliers); its
+    solve against the reference, scaled by frame 29's sparse depths of the same keypoints, puts every centre
+    within 0.02 (measured 0.005; the window normalised, the farthest at 1)."""
+    import numpy as np
+
     model, frames, truth = _real_window(vo_data, "nerf:ngp_fox", (30, 29, 13))
     cells = model.solve_geometry(*frames(0), finer=frames, sparse=False)
     assert cells.solved[0].tolist() == [True, True, False] and _rotation_errors_deg(cells, truth)[2] > 30.0
     g = model.solve_geometry(*frames(0), finer=frames)
-    assert bool(g.solved[0].all()) and not bool(g.scaled[0, 2])
+    assert bool(g.determined[0].all())
     errors = _rotation_errors_deg(g, truth)
     assert max(errors) < 2.0 and int(g.inliers[0, 2]) >= 80, errors
+    centres = truth[:, :3, 3] / np.linalg.norm(truth[:, :3, 3], axis=1).max()
+    assert np.linalg.norm(g.centres[0].numpy() - centres, axis=1).max() < 0.02
 
 FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
 

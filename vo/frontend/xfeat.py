@@ -89,17 +89,16 @@ class LighterGlueMatcher:
         return self.detector.detect_and_compute(gray)
 
     def match(self, a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], size_a: tuple[int, int],
-              size_b: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """Matches between :meth:`features` ``a`` and ``b`` of images of ``size_*`` (H, W): ``(uv_a, uv_b)``
-        (K, 2) px."""
+              size_b: tuple[int, int]) -> np.ndarray:
+        """Matches between :meth:`features` ``a`` and ``b`` of images of ``size_*`` (H, W): ``(K, 2)`` indices
+        of their keypoints, ``[index in a, index in b]``."""
         torch = self._torch
         if len(a[0]) == 0 or len(b[0]) == 0:
-            return np.zeros((0, 2)), np.zeros((0, 2))
+            return np.zeros((0, 2), np.int64)
 
         def image(f, size):
             return {"keypoints": torch.from_numpy(f[0]).float()[None], "descriptors": torch.from_numpy(f[1])[None],
                     "image_size": torch.tensor([[size[1], size[0]]])}  # (W, H)
 
         with torch.inference_mode():
-            pairs = self.net({"image0": image(a, size_a), "image1": image(b, size_b)})["matches"][0].numpy()
-        return a[0][pairs[:, 0]], b[0][pairs[:, 1]]
+            return self.net({"image0": image(a, size_a), "image1": image(b, size_b)})["matches"][0].numpy()
