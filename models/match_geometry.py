@@ -37,12 +37,13 @@ solve at the coarser one is a second solve too: their cells differ, and mostly s
 reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
 by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
-by the predicted rays (:meth:`MatchGeometry.rotations`). Frames whose solve fails (or whose centre has no scale),
-components included, keep the classical conversion of the predicted rays for their centre (and, outside a component,
-for their rotation), and the estimator marks them unreliable. Everything runs in float64 on the CPU without
-gradient: the head learns what this geometry gets wrong, not the geometry. (A bundle adjustment of the whole window
-on these points was tried and dropped: new_tsukuba's Sim(3) ATE went from 1.24 % to 7.5 % of the path, kitti_seq1's
-from 0.18 % to 0.50 %.)
+by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
+through LighterGlue's sparse matches under the same weak-solve rule (:func:`join_unsolved`). Frames whose solve
+fails (or whose centre has no scale), components included, keep the classical conversion of the predicted rays
+for their centre (and, outside a component, for their rotation), and the estimator marks them unreliable.
+Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong, not the
+geometry. (A bundle adjustment of the whole window on these points was tried and dropped: new_tsukuba's Sim(3) ATE
+went from 1.24 % to 7.5 % of the path, kitti_seq1's from 0.18 % to 0.50 %.)
 """
 
 from __future__ import annotations
