@@ -789,18 +789,21 @@ def _pnp(uv: np.ndarray, X_ref: np.ndarray, K: np.ndarray, size: tuple[int, int]
 def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torch.Tensor, matcher) -> list[int]:
     """Window ``b``'s frames the cells left unsolved joined to its solved side through sparse matches:
     ``matcher`` (:class:`vo.frontend.xfeat.LighterGlueMatcher`) on ``images`` (N, 3, H, W) in [0, 1] with ``K``
-    (N, 3, 3) in their pixels. Each unsolved frame's candidates are its solves against the solved frames, composed
-    to the reference; the one kept is :func:`agreed_rotation`'s (two agreeing within :data:`CONFIRM_DEG`, else
-    one of at least :data:`CHAIN_BELOW` inliers), and the frame with the best-seen kept candidate joins first, so
-    frames join along the strongest links and later ones may be solved through them. A frame of a component
-    brings its component's mutual rotations along. A joined frame whose own solve against the reference agrees
-    with its rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`).
-    Updates ``geometry`` in place; returns the joined frames in the order joined.
+    (N, 3, 3) in their pixels. An unsolved frame's candidates are its solves against the solved frames and the
+    paths through another unsolved frame (its solve against that frame, and that frame's against a solved one),
+    composed to the reference; one is kept only where two independent ones agree within :data:`CONFIRM_DEG`
+    (:func:`agreed_rotation`, never one alone), and the frame with the best-seen kept candidate joins first, so
+    later ones may be solved through it. A frame of a component brings its component's mutual rotations along. A
+    joined frame whose own solve against the reference agrees with its rotation also takes that solve's centre,
+    scaled as the cells' are (:func:`_sparse_centres`). Updates ``geometry`` in place; returns the joined frames in
+    the order joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
     both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
-    LighterGlue's solves come within 15° on 17 of 30 pairs, the cells' on 11, SIFT's on 9. Its solves of a few
-    dozen inliers are often wrong (ngp_fox: 38–84 inliers 43–107° off), hence the house's rule for weak solves."""
+    LighterGlue's solves come within 15° on 17 of 30 pairs, the cells' on 11, SIFT's on 9. But alone they are not
+    to be trusted on any number of inliers: kitti_seq1's forward motion along a road gives solves of 120–229
+    inliers 10–85° off (a narrow field of view confuses turning with moving), and ngp_fox's of 38–84, 43–107° off.
+    Paths through unsolved frames let a window that only the reference holds join by its triangles."""
     solved = geometry.solved[b].numpy().copy()
     if solved.all():
         return []
@@ -826,9 +829,14 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     while not solved.all():
         kept = {}
         for i in np.flatnonzero(~solved).tolist():
-            candidates = [(fit.inliers, R[j] @ fit.R, j == 0) for j in np.flatnonzero(solved).tolist()
-                          if (fit := link(i, j)) is not None]  # R_ref_from_i = R_ref_from_j · R_j_from_i
-            if (agreed := agreed_rotation(candidates, alone=CHAIN_BELOW)) is not None:
+            candidates = []  # (inliers of the weaker link, R_ref_from_i, direct)
+            for j in np.flatnonzero(solved).tolist():
+                if (fit := link(i, j)) is not None:
+                    candidates.append((fit.inliers, R[j] @ fit.R, j == 0))  # R_ref_from_j · R_j_from_i
+                for k in np.flatnonzero(~solved).tolist():
+                    if k != i and (ik := link(i, k)) is not None and (kj := link(k, j)) is not None:
+                        candidates.append((min(ik.inliers, kj.inliers), R[j] @ kj.R @ ik.R, False))
+            if (agreed := agreed_rotation(candidates, alone=None)) is not None:
                 kept[i] = agreed
         if not kept:
             break

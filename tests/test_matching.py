@@ -542,9 +542,10 @@ def test_an_unsolved_frame_joins_through_the_sparse_matches(walk_window, lighter
 
 def test_a_window_the_cells_leave_to_the_reference_alone_joins_whole(lighterglue):
     """A 512² walk window turning 5–41° (the first finer octave, where the join runs), every frame but the
-    reference made unsolved: the best-seen frame joins alone (at least CHAIN_BELOW inliers), the rest through it
-    and the reference, and the widest joined baseline sets the window's free scale: every rotation within 0.5°
-    and every centre within 0.02 of the truth, the farthest at 1 (measured 0.1° and 0.006)."""
+    reference made unsolved: no solve is kept alone, but the window's triangles agree (a frame's solve against the
+    reference and the path through another frame), so the frames join one by one, and the widest joined baseline
+    sets the window's free scale: every rotation within 0.5° and every centre within 0.02 of the truth, the
+    farthest at 1 (measured 0.1° and 0.006)."""
     from models.match_geometry import join_unsolved
     from vo.normalize import normalize_sequence
     from vo.synth import sample_window
@@ -564,8 +565,8 @@ def test_a_window_the_cells_leave_to_the_reference_alone_joins_whole(lighterglue
 
 
 def test_a_frame_of_another_scene_joins_nothing(walk_window, lighterglue):
-    """A frame of another walk in the window: the cells leave it unsolved and no sparse solve of it is strong or
-    confirmed by a second one, so it stays unsolved (the rays' pose, flagged)."""
+    """A frame of another walk in the window: the cells leave it unsolved and no two of its sparse solves agree,
+    so it stays unsolved (the rays' pose, flagged)."""
     from models.match_geometry import join_unsolved
     from vo.synth import sample_window
 
