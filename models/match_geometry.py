@@ -87,6 +87,10 @@ MIN_TRIANGULATION_DEG = 1.0
 TRUST_INLIERS = 40
 # Angle within which a weak rotation and one composed through a registered frame agree.
 CONFIRM_DEG = 3.0
+# A sparse solve stands alone (no second one agreeing) on CHAIN_BELOW inliers when no rotation RIVAL_DEG from it
+# is supported by RIVAL_SHARE of its support (vo.frontend.geometry.rival_share).
+RIVAL_DEG = 15.0
+RIVAL_SHARE = 0.8
 RANSAC_ITERATIONS = (100, 2000)
 # A window that leaves a frame unsolved, or solved on under CHAIN_BELOW inliers, is solved again on its frames an
 # octave finer (this many times the pixels), and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells
@@ -804,6 +808,8 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     to be trusted on any number of inliers: kitti_seq1's forward motion along a road gives solves of 120–229
     inliers 10–85° off (a narrow field of view confuses turning with moving), and ngp_fox's of 38–84, 43–107° off.
     Paths through unsolved frames let a window that only the reference holds join by its triangles."""
+    from vo.frontend.geometry import rival_share
+
     solved = geometry.solved[b].numpy().copy()
     if solved.all():
         return []
@@ -811,6 +817,8 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     size = tuple(grey.shape[-2:])
     feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     links: dict[tuple[int, int], _PairFit | None] = {}
+    matched: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # link → (uv in i, uv in j) px
+    alone: dict[tuple[int, int], bool] = {}
 
     def link(i: int, j: int) -> _PairFit | None:
         """Frame i against frame j on the sparse matches (R = R_j_from_i; depths keyed by j's keypoints)."""
@@ -819,29 +827,44 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
                 if k not in feats:
                     feats[k] = matcher.features(grey[k])
             pairs = matcher.match(feats[j], feats[i], size, size)  # [keypoint of j, keypoint of i]
-            links[i, j] = _solve_pair(feats[i][0][pairs[:, 1]], feats[j][0][pairs[:, 0]], Ks[i], Ks[j], pairs[:, 0])
+            matched[i, j] = (feats[i][0][pairs[:, 1]], feats[j][0][pairs[:, 0]])
+            links[i, j] = _solve_pair(*matched[i, j], Ks[i], Ks[j], pairs[:, 0])
         return links[i, j]
+
+    def stands_alone(i: int, j: int) -> bool:
+        """Link i → j may be trusted without a second solve: CHAIN_BELOW inliers and no rival rotation."""
+        if (i, j) not in alone:
+            fit = link(i, j)
+            alone[i, j] = fit is not None and fit.inliers >= CHAIN_BELOW and rival_share(
+                _bearings(matched[i, j][0], Ks[i]), _bearings(matched[i, j][1], Ks[j]), fit.R,
+                INLIER_PX / float(Ks[j][0, 0]), away_deg=RIVAL_DEG) < RIVAL_SHARE
+        return alone[i, j]
 
     R = geometry.R_world_from_cam[b].numpy().copy()
     component = geometry.component[b].numpy().copy()
     R_component = R.copy()  # a component's frames: R_anchor_from_cam
     joined: list[int] = []
     while not solved.all():
-        kept = {}
+        kept, lone = {}, {}
         for i in np.flatnonzero(~solved).tolist():
-            candidates = []  # (inliers of the weaker link, R_ref_from_i, direct)
+            candidates = []  # (inliers of the weaker link, R_ref_from_i, direct, links)
             for j in np.flatnonzero(solved).tolist():
                 if (fit := link(i, j)) is not None:
-                    candidates.append((fit.inliers, R[j] @ fit.R, j == 0))  # R_ref_from_j · R_j_from_i
+                    candidates.append((fit.inliers, R[j] @ fit.R, j == 0, [(i, j)]))  # R_ref_from_j · R_j_from_i
                 for k in np.flatnonzero(~solved).tolist():
                     if k != i and (ik := link(i, k)) is not None and (kj := link(k, j)) is not None:
-                        candidates.append((min(ik.inliers, kj.inliers), R[j] @ kj.R @ ik.R, False))
+                        candidates.append((min(ik.inliers, kj.inliers), R[j] @ kj.R @ ik.R, False, [(i, k), (k, j)]))
             if (agreed := agreed_rotation(candidates, alone=None)) is not None:
                 kept[i] = agreed
+            else:
+                lone[i] = next((c for c in sorted(candidates, key=lambda c: -c[0])
+                                if c[0] >= CHAIN_BELOW and all(stands_alone(*ln) for ln in c[3])), None)
+        # Agreed solves join first: a frame they join may give a lone frame its second solve.
+        kept = kept or {i: c for i, c in lone.items() if c is not None}
         if not kept:
             break
         i = max(kept, key=lambda k: kept[k][0])
-        n, R_i, _ = kept[i]
+        n, R_i = kept[i][:2]
         mates = [i] if component[i] < 1 else np.flatnonzero((component == component[i]) & ~solved).tolist()
         for m in mates:
             R[m] = R_i @ R_component[i].T @ R_component[m]

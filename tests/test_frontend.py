@@ -8,7 +8,7 @@ import pytest
 
 from vo.frames import CameraIntrinsics, Frame
 from vo.frontend.baseline import frame_to_frame_vo
-from vo.frontend.geometry import GeometrySolver, absolute_pose, relative_pose
+from vo.frontend.geometry import GeometrySolver, absolute_pose, relative_pose, rival_share
 from vo.frontend.tracks import FeatureKind, KLTTracker, TrackerConfig
 from vo.frontend.window import TrackWindowEstimator
 from vo.geometry import geodesic_angle_deg, se3_from_Rt, se3_inverse, so3_exp
@@ -85,6 +85,43 @@ def test_relative_and_absolute_pose_with_outliers(solver):
     pnp = absolute_pose(pb, X, K, (640, 480), solver, 2.0)
     assert geodesic_angle_deg(pnp.T_b_from_a[:3, :3], T[:3, :3]) < 0.1
     assert np.linalg.norm(pnp.T_b_from_a[:3, 3] - T[:3, 3]) < 0.01
+
+
+def _bearing_matches(rng, X, T_b_from_a, K, outliers=0.3, noise_px=0.3):
+    """Unit-focal matches of points ``X`` (M, 3) in frame a, seen from a and from ``T_b_from_a``."""
+    def project(T):
+        x = (X @ T[:3, :3].T + T[:3, 3]) @ K.T
+        return x[:, :2] / x[:, 2:] + rng.normal(0, noise_px, (len(X), 2))
+
+    pa, pb = project(np.eye(4)), project(T_b_from_a)
+    bad = rng.random(len(X)) < outliers
+    pb[bad] = rng.uniform([0, 0], [640, 480], (bad.sum(), 2))
+    return (pa - K[:2, 2]) / K[0, 0], (pb - K[:2, 2]) / K[0, 0]
+
+
+def test_a_rotation_the_matches_tell_apart_has_no_rival_and_a_plane_gives_one():
+    """A box of points seen across a sideways baseline (30 % outliers): no rotation 15° away is supported by
+    a third of the true one's inliers (measured 0.25), and a rotation 28° off the truth, which no hypothesis
+    comes near, has one (the truth). A plane seen across a third of its distance: its homography's second
+    decomposition, 19° from the truth, explains the matches about as well (measured 0.85), so the true pose
+    has a rival."""
+    import cv2
+
+    from models.match_geometry import RIVAL_SHARE
+
+    rng = np.random.default_rng(5)
+    K = np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]])
+    T = se3_from_Rt(so3_exp(np.array([0.02, -0.15, 0.01])), np.array([0.5, 0.05, 0.1]))
+    xa, xb = _bearing_matches(rng, rng.uniform([-3, -2, 4], [3, 2, 10], (300, 3)), T, K)
+    assert rival_share(xa, xb, T[:3, :3], 1.0 / 400) < 0.35
+    assert rival_share(xa, xb, so3_exp(np.array([0.0, 0.5, 0.0])) @ T[:3, :3], 1.0 / 400) > 1.0
+
+    T = se3_from_Rt(T[:3, :3], np.array([2.0, 0.0, 0.0]))
+    X = np.c_[rng.uniform([-3, -2], [3, 2], (300, 2)), np.full(300, 6.0)]  # the plane z = 6
+    _, R_alt, _, _ = cv2.decomposeHomographyMat(K @ (T[:3, :3] + np.outer(T[:3, 3], [0, 0, 1 / 6])) @ np.linalg.inv(K), K)
+    assert max(geodesic_angle_deg(R, T[:3, :3]) for R in R_alt) > 15.0  # 19.2°
+    xa, xb = _bearing_matches(rng, X, T, K)
+    assert rival_share(xa, xb, T[:3, :3], 1.0 / 400) >= RIVAL_SHARE
 
 
 def _frames(images, K, T=None):

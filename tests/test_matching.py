@@ -542,8 +542,8 @@ def test_an_unsolved_frame_joins_through_the_sparse_matches(walk_window, lighter
 
 def test_a_window_the_cells_leave_to_the_reference_alone_joins_whole(lighterglue):
     """A 512² walk window turning 5–41° (the first finer octave, where the join runs), every frame but the
-    reference made unsolved: no solve is kept alone, but the window's triangles agree (a frame's solve against the
-    reference and the path through another frame), so the frames join one by one, and the widest joined baseline
+    reference made unsolved: the window's triangles agree (a frame's solve against the reference and the path
+    through another frame), so the frames join one by one, and the widest joined baseline
     sets the window's free scale: every rotation within 0.5° and every centre within 0.02 of the truth, the
     farthest at 1 (measured 0.1° and 0.006)."""
     from models.match_geometry import join_unsolved
@@ -562,6 +562,36 @@ def test_a_window_the_cells_leave_to_the_reference_alone_joins_whole(lighterglue
     assert max(errors) < 0.5, errors
     centre = np.linalg.norm(g.centres[0].numpy() - T[:, :3, 3], axis=-1)
     assert centre.max() < 0.02, centre
+
+
+def test_a_lone_sparse_solve_without_a_rival_joins(lighterglue, monkeypatch):
+    """A 512² walk pair, the second frame made unsolved: its solve against the reference is the only candidate,
+    with hundreds of inliers and no rotation 15° away that explains 0.8 of them, so it joins alone, within 0.5°
+    of the truth's 3.9° turn (measured 0.007° on 944 inliers); given a rival (the share forced to 1), it stays
+    unsolved."""
+    import models.match_geometry as mg
+    from vo.normalize import normalize_sequence
+    from vo.synth import sample_window
+
+    window = sample_window(7, "trajectory", n_frames=2, size=512, stride_range=(10, 10))
+    T, _ = normalize_sequence(window.T_world_from_cam)
+
+    def unsolved():
+        g = _geometry(window)
+        g.solved[0, 1], g.scaled[0, 1] = False, False
+        g.R_world_from_cam[0, 1], g.centres[0, 1] = torch.eye(3, dtype=torch.float64), 0.0
+        return g
+
+    g = unsolved()
+    assert mg.join_unsolved(g, 0, *_window_tensors(window), lighterglue) == [1]
+    assert int(g.inliers[0, 1]) >= mg.CHAIN_BELOW, g.inliers
+    assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 0.5
+    assert _rot_err_deg(np.eye(3), T[1, :3, :3]) > 3.0
+
+    monkeypatch.setattr("vo.frontend.geometry.rival_share", lambda *args, **kwargs: 1.0)
+    g = unsolved()
+    assert mg.join_unsolved(g, 0, *_window_tensors(window), lighterglue) == []
+    assert not bool(g.solved[0, 1])
 
 
 def test_a_frame_of_another_scene_joins_nothing(walk_window, lighterglue):

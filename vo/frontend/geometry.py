@@ -7,6 +7,7 @@ Relative translations have unit length.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -104,6 +105,50 @@ def absolute_pose(pts: np.ndarray, points_3d: np.ndarray, K: np.ndarray, size: t
     inl = np.zeros(len(pts), bool)
     inl[idx] = True
     return PoseFit(se3_from_Rt(cv2.Rodrigues(rvec)[0], tvec.reshape(3)), inl)
+
+
+def rival_share(pts_a: np.ndarray, pts_b: np.ndarray, R_b_from_a: np.ndarray, threshold: float,
+                away_deg: float = 15.0, samples: int = 500, seed: int = 0) -> float:
+    """How well a rotation at least ``away_deg`` from ``R_b_from_a`` explains the matches, as a share of how
+    well one near it does (within a third of ``away_deg``): the most inliers of any five-point hypothesis away
+    over the most of any near, on ``samples`` random minimal samples of the ``(M, 2)`` matches in unit-focal
+    coordinates (PoseLib's five-point solver; Sampson error under ``threshold`` counts). 1 or more: the matches
+    do not tell the rotation apart from another; infinite when no hypothesis comes near it (nothing vouches for
+    it), 0 when none is away.
+
+    Why: a robust solve keeps the most supported hypothesis however close the runner-up is. Forward motion along
+    a road seen through a narrow field of view gives essential matrices 15–95° off whose support equals the true
+    pose's (on kitti_seq1's LighterGlue matches, a rival far from every such solve holds 0.92–1.0 of its
+    support; far from a right one, 0.8 at the median), so a lone solve is trusted only when it has no rival."""
+    import poselib
+
+    if len(pts_a) < 5:
+        return math.inf
+    rng = np.random.default_rng(seed)
+    a, b = np.c_[pts_a, np.ones(len(pts_a))], np.c_[pts_b, np.ones(len(pts_b))]
+    a_unit = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b_unit = b / np.linalg.norm(b, axis=1, keepdims=True)
+    R_hyp, E_hyp = [], []
+    for _ in range(samples):
+        pick = rng.choice(len(a), 5, replace=False)
+        for pose in poselib.relpose_5pt(a_unit[pick], b_unit[pick]):
+            t = pose.t / max(np.linalg.norm(pose.t), 1e-12)
+            R_hyp.append(pose.R)
+            E_hyp.append(np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ pose.R)
+    if not R_hyp:
+        return math.inf
+    E = np.stack(E_hyp)  # (H, 3, 3)
+    Ea = E @ a.T  # (H, 3, M)
+    Etb = np.swapaxes(E, 1, 2) @ b.T
+    residual = np.einsum("mi,him->hm", b, Ea) ** 2
+    norm = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
+    support = (residual < threshold ** 2 * norm).sum(axis=1)  # Sampson error under the threshold
+    cos = (np.einsum("hij,ij->h", np.stack(R_hyp), R_b_from_a) - 1.0) / 2.0
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    near, away = angle < away_deg / 3.0, angle >= away_deg
+    if not near.any():
+        return math.inf
+    return float(support[away].max() / support[near].max()) if away.any() else 0.0
 
 
 def rotation_from_homography(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray,
