@@ -38,7 +38,8 @@ reference's side of the window cannot reach but that see each other (an orbit's 
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
 by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
 by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
-through LighterGlue's sparse matches under the same weak-solve rule (:func:`join_unsolved`). Frames whose solve
+through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
+supported (:func:`join_unsolved`). Frames whose solve
 fails (or whose centre has no scale), components included, keep the classical conversion of the predicted rays
 for their centre (and, outside a component, for their rotation), and the estimator marks them unreliable.
 Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong, not the
@@ -795,19 +796,24 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     ``matcher`` (:class:`vo.frontend.xfeat.LighterGlueMatcher`) on ``images`` (N, 3, H, W) in [0, 1] with ``K``
     (N, 3, 3) in their pixels. An unsolved frame's candidates are its solves against the solved frames and the
     paths through another unsolved frame (its solve against that frame, and that frame's against a solved one),
-    composed to the reference; one is kept only where two independent ones agree within :data:`CONFIRM_DEG`
-    (:func:`agreed_rotation`, never one alone), and the frame with the best-seen kept candidate joins first, so
-    later ones may be solved through it. A frame of a component brings its component's mutual rotations along. A
+    composed to the reference; one is kept where two independent ones agree within :data:`CONFIRM_DEG`
+    (:func:`agreed_rotation`), and the frame with the best-seen kept candidate joins first, so later ones may be
+    solved through it. Only when no frame has two that agree does a candidate stand alone: one of at least
+    :data:`CHAIN_BELOW` inliers whose every link has no rival rotation :data:`RIVAL_DEG` away supported by
+    :data:`RIVAL_SHARE` of its support (:func:`vo.frontend.geometry.rival_share`). A frame of a component brings its component's mutual rotations along. A
     joined frame whose own solve against the reference agrees with its rotation also takes that solve's centre,
     scaled as the cells' are (:func:`_sparse_centres`). Updates ``geometry`` in place; returns the joined frames in
     the order joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
     both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
-    LighterGlue's solves come within 15° on 17 of 30 pairs, the cells' on 11, SIFT's on 9. But alone they are not
-    to be trusted on any number of inliers: kitti_seq1's forward motion along a road gives solves of 120–229
-    inliers 10–85° off (a narrow field of view confuses turning with moving), and ngp_fox's of 38–84, 43–107° off.
-    Paths through unsolved frames let a window that only the reference holds join by its triangles."""
+    LighterGlue's solves come within 15° on 17 of 30 pairs, the cells' on 11, SIFT's on 9. But the inlier count
+    does not tell a wrong one: kitti_seq1's forward motion along a road gives solves of 120–229 inliers 10–85° off
+    (a narrow field of view confuses turning with moving), and ngp_fox's of 38–84, 43–107° off. A rival does: of
+    the LighterGlue solves of at least 80 inliers on the pairs of the three real sets' 40 N = 3 evaluation sets,
+    the 42 that are 15° or more off all have a rival holding 0.91 or more of their support, and 133 of the 225
+    right ones none holding 0.8. Paths through unsolved frames let a window that only the reference holds join
+    by its triangles."""
     from vo.frontend.geometry import rival_share
 
     solved = geometry.solved[b].numpy().copy()

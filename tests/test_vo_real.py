@@ -115,6 +115,38 @@ def test_a_frame_the_cells_leave_unsolved_joins_through_the_sparse_matches_on_ng
     centres = truth[:, :3, 3] / np.linalg.norm(truth[:, :3, 3], axis=1).max()
     assert np.linalg.norm(g.centres[0].numpy() - centres, axis=1).max() < 0.02
 
+@pytest.mark.parametrize(("rows", "joins"), [((30, 10), False), ((14, 0), True)])
+def test_a_lone_sparse_solve_joins_only_without_a_rival_on_kitti_seq1(vo_data, monkeypatch, rows, joins):
+    """kitti_seq1, 512² (the first finer octave), the second frame made unsolved so that its LighterGlue solve
+    against the reference is its only candidate. Frame 10 against 30, 20 frames down the straight road: 124
+    inliers but 85° off, and a rotation 15° or more from it explains as many matches (rival share measured
+    0.97), so it stays unsolved; without the rival test it would join that far off. Frame 0 against 14: 393
+    inliers, 0.7° off, no rival of 0.8 (measured 0.66), so it joins, within 2°."""
+    import math
+
+    import models.match_geometry as mg
+    from vo.frontend.xfeat import LighterGlueMatcher
+
+    model, frames, truth = _real_window(vo_data, "seq:kitti_seq1", rows)
+    images, K = frames(1)
+    matcher = LighterGlueMatcher()
+
+    def join():
+        g = model.solve_geometry(*frames(0), sparse=False)
+        g.solved[0, 1], g.scaled[0, 1], g.component[0, 1] = False, False, 0
+        g.R_world_from_cam[0, 1], g.centres[0, 1] = torch.eye(3, dtype=torch.float64), 0.0
+        return g, mg.join_unsolved(g, 0, images[0], K[0], matcher)
+
+    g, joined = join()
+    assert joined == ([1] if joins else []) and bool(g.solved[0, 1]) == joins
+    if joins:
+        assert int(g.inliers[0, 1]) >= mg.CHAIN_BELOW and _rotation_errors_deg(g, truth)[1] < 2.0
+    else:
+        monkeypatch.setattr(mg, "RIVAL_SHARE", math.inf)
+        g, joined = join()
+        assert joined == [1] and int(g.inliers[0, 1]) >= mg.CHAIN_BELOW and _rotation_errors_deg(g, truth)[1] > 15.0
+
+
 FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
 
 

@@ -148,7 +148,7 @@ def rival_share(pts_a: np.ndarray, pts_b: np.ndarray, R_b_from_a: np.ndarray, th
     near, away = angle < away_deg / 3.0, angle >= away_deg
     if not near.any():
         return math.inf
-    return float(support[away].max() / support[near].max()) if away.any() else 0.0
+    return float(support[away].max() / max(support[near].max(), 1)) if away.any() else 0.0
 
 
 def rotation_from_homography(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray,
