@@ -608,6 +608,21 @@ def test_a_frame_of_another_scene_joins_nothing(walk_window, lighterglue):
     assert not bool(g.solved[0, 3]) and bool(g.solved[0, [0, 1, 2, 4, 5]].all())
 
 
+def test_lighterglue_weights_that_do_not_fit_are_a_one_line_error(monkeypatch, tmp_path):
+    """A weights file with one layer renamed (another wheel's layout) would leave that layer random: refused,
+    naming the file and the layer."""
+    import vo.frontend.xfeat as xfeat
+
+    state = torch.load(xfeat.lighterglue_weights_file(), map_location="cpu", weights_only=True)
+    key = next(k for k in state if k.startswith("matcher.") and "self_attn" in k)
+    state[key.replace("self_attn", "self_attention")] = state.pop(key)
+    path = tmp_path / "renamed.pt"
+    torch.save(state, path)
+    monkeypatch.setattr(xfeat, "lighterglue_weights_file", lambda: path)
+    with pytest.raises(CheckpointError, match=r"renamed\.pt: does not fit kornia's LightGlue \(1 weights missing"):
+        xfeat.LighterGlueMatcher()
+
+
 def test_missing_lighterglue_weights_are_a_one_line_error(monkeypatch):
     import vo.frontend.xfeat as xfeat
 

@@ -78,11 +78,20 @@ class LighterGlueMatcher:
             self.net = LightGlue(None).eval()
         finally:
             LightGlue.default_conf = saved
-        state = torch.load(lighterglue_weights_file(), map_location="cpu", weights_only=True)
+        path = lighterglue_weights_file()
+        state = torch.load(path, map_location="cpu", weights_only=True)
         for i in range(self.net.conf.n_layers):  # the wheel's key layout, as its wrapper renames it
             state = {k.replace(f"self_attn.{i}", f"transformers.{i}.self_attn")
                      .replace(f"cross_attn.{i}", f"transformers.{i}.cross_attn"): v for k, v in state.items()}
-        self.net.load_state_dict({k.replace("matcher.", ""): v for k, v in state.items()}, strict=False)
+        loaded = self.net.load_state_dict({k.replace("matcher.", ""): v for k, v in state.items()}, strict=False)
+        # The file also carries XFeat's backbone (extractor.*); the confidence thresholds are computed, not stored.
+        # Anything else amiss would leave a matcher with random layers, matching nothing right.
+        missing = [k for k in loaded.missing_keys if k != "confidence_thresholds"]
+        unexpected = [k for k in loaded.unexpected_keys if not k.startswith("extractor.")]
+        if missing or unexpected:
+            raise CheckpointError(f"{path}: does not fit kornia's LightGlue ({len(missing)} weights missing, "
+                                  f"e.g. {(missing or unexpected)[0]!r}; {len(unexpected)} unexpected; reinstall "
+                                  f"{XFEAT_PACKAGE} or the kornia it was made for)")
 
     def features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints ``(M, 2)`` px and descriptors ``(M, 64)`` of a grey image ``(H, W)`` uint8."""
