@@ -364,12 +364,16 @@ def _walk_octaves(rows):
 
 def test_a_turn_the_first_octave_cannot_match_is_solved_two_octaves_finer():
     """A hand-held walk's frames 11 and 1 (a 34.7° turn, 256² renders): no solve from the cells of the frames
-    or of the frames at 512²; 2-px cells (the frames at 1024², ``finer(2)``) solve it within 1°."""
+    or of the frames at 512²; 2-px cells (the frames at 1024², ``finer(2)``) solve it within 1°. At 512² the
+    sparse join solves it too, alone (LighterGlue, no rival): within 0.5° (measured 0.04° on 352 inliers)."""
     T, frames = _walk_octaves([11, 1])
     assert 34.0 < _rot_err_deg(np.eye(3), T[1, :3, :3]) < 36.0
     net = CameraRayTokenNet(get_preset("small")).eval()
-    at_512 = net.solve_geometry(*frames(0), finer=lambda level: frames(1))  # every level given the 512² frames
+    at_512 = net.solve_geometry(*frames(0), finer=lambda level: frames(1), sparse=False)  # every level at 512²
     assert not bool(at_512.solved[0, 1])
+    joined = net.solve_geometry(*frames(0), finer=lambda level: frames(1))
+    assert bool(joined.solved[0, 1]) and int(joined.inliers[0, 1]) >= 80
+    assert _rot_err_deg(joined.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 0.5
     g = net.solve_geometry(*frames(0), finer=frames)
     assert bool(g.solved[0, 1]) and bool(g.scaled[0, 1]) and int(g.inliers[0, 1]) > 150  # measured 354
     assert _rot_err_deg(g.R_world_from_cam[0, 1].numpy(), T[1, :3, :3]) < 1.0  # measured 0.1°
