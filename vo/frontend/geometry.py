@@ -118,8 +118,9 @@ def rival_share(pts_a: np.ndarray, pts_b: np.ndarray, R_b_from_a: np.ndarray, th
 
     Why: a robust solve keeps the most supported hypothesis however close the runner-up is. Forward motion along
     a road seen through a narrow field of view gives essential matrices 15–95° off whose support equals the true
-    pose's (on kitti_seq1's LighterGlue matches, a rival far from every such solve holds 0.92–1.0 of its
-    support; far from a right one, 0.8 at the median), so a lone solve is trusted only when it has no rival."""
+    pose's (on kitti_seq1's LighterGlue matches, a rival 15° from each of the 27 solves of ≥ 80 inliers 15° or
+    more off holds 0.92–1.33 of its support; from the right ones, 0.77 at the median), so a lone solve is
+    trusted only when it has no rival."""
     import poselib
 
     if len(pts_a) < 5:
