@@ -800,10 +800,10 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     (:func:`agreed_rotation`), and the frame with the best-seen kept candidate joins first, so later ones may be
     solved through it. Only when no frame has two that agree does a candidate stand alone: one of at least
     :data:`CHAIN_BELOW` inliers whose every link has no rival rotation :data:`RIVAL_DEG` away supported by
-    :data:`RIVAL_SHARE` of its support (:func:`vo.frontend.geometry.rival_share`). A frame of a component brings its component's mutual rotations along. A
-    joined frame whose own solve against the reference agrees with its rotation also takes that solve's centre,
-    scaled as the cells' are (:func:`_sparse_centres`). Updates ``geometry`` in place; returns the joined frames in
-    the order joined.
+    :data:`RIVAL_SHARE` of its support (:func:`vo.frontend.geometry.rival_share`). A frame of a component brings
+    its component's mutual rotations along. A joined frame whose own solve against the reference agrees with its
+    rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`). Updates
+    ``geometry`` in place; returns the joined frames in the order joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
     both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
@@ -851,7 +851,7 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     R_component = R.copy()  # a component's frames: R_anchor_from_cam
     joined: list[int] = []
     while not solved.all():
-        kept, lone = {}, {}
+        kept, unagreed = {}, {}
         for i in np.flatnonzero(~solved).tolist():
             candidates = []  # (inliers of the weaker link, R_ref_from_i, direct, links)
             for j in np.flatnonzero(solved).tolist():
@@ -863,10 +863,15 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
             if (agreed := agreed_rotation(candidates, alone=None)) is not None:
                 kept[i] = agreed
             else:
-                lone[i] = next((c for c in sorted(candidates, key=lambda c: -c[0])
-                                if c[0] >= CHAIN_BELOW and all(stands_alone(*ln) for ln in c[3])), None)
-        # Agreed solves join first: a frame they join may give a lone frame its second solve.
-        kept = kept or {i: c for i, c in lone.items() if c is not None}
+                unagreed[i] = candidates
+        # Agreed solves join first (a frame they join may give a lone frame its second solve); only without one is
+        # a frame's best-seen candidate that stands alone tried.
+        if not kept:
+            for i, candidates in unagreed.items():
+                lone = (c for c in sorted(candidates, key=lambda c: -c[0])
+                        if c[0] >= CHAIN_BELOW and all(stands_alone(*ln) for ln in c[3]))
+                if (c := next(lone, None)) is not None:
+                    kept[i] = c
         if not kept:
             break
         i = max(kept, key=lambda k: kept[k][0])

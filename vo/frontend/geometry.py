@@ -14,7 +14,7 @@ from enum import StrEnum
 import cv2
 import numpy as np
 
-from vo.geometry import se3_from_Rt
+from vo.geometry import geodesic_angle_deg, se3_from_Rt, skew
 
 
 class GeometrySolver(StrEnum):
@@ -129,23 +129,19 @@ def rival_share(pts_a: np.ndarray, pts_b: np.ndarray, R_b_from_a: np.ndarray, th
     a, b = np.c_[pts_a, np.ones(len(pts_a))], np.c_[pts_b, np.ones(len(pts_b))]
     a_unit = a / np.linalg.norm(a, axis=1, keepdims=True)
     b_unit = b / np.linalg.norm(b, axis=1, keepdims=True)
-    R_hyp, E_hyp = [], []
-    for _ in range(samples):
-        pick = rng.choice(len(a), 5, replace=False)
-        for pose in poselib.relpose_5pt(a_unit[pick], b_unit[pick]):
-            t = pose.t / max(np.linalg.norm(pose.t), 1e-12)
-            R_hyp.append(pose.R)
-            E_hyp.append(np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ pose.R)
-    if not R_hyp:
+    picks = [rng.choice(len(a), 5, replace=False) for _ in range(samples)]
+    poses = [pose for pick in picks for pose in poselib.relpose_5pt(a_unit[pick], b_unit[pick])]
+    if not poses:
         return math.inf
-    E = np.stack(E_hyp)  # (H, 3, 3)
+    R_hyp = np.stack([pose.R for pose in poses])  # (H, 3, 3)
+    t_hyp = np.stack([pose.t for pose in poses])
+    E = skew(t_hyp / np.maximum(np.linalg.norm(t_hyp, axis=1, keepdims=True), 1e-12)) @ R_hyp
     Ea = E @ a.T  # (H, 3, M)
     Etb = np.swapaxes(E, 1, 2) @ b.T
     residual = np.einsum("mi,him->hm", b, Ea) ** 2
     norm = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
     support = (residual < threshold ** 2 * norm).sum(axis=1)  # Sampson error under the threshold
-    cos = (np.einsum("hij,ij->h", np.stack(R_hyp), R_b_from_a) - 1.0) / 2.0
-    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    angle = geodesic_angle_deg(R_b_from_a, R_hyp)
     near, away = angle < away_deg / 3.0, angle >= away_deg
     if not near.any():
         return math.inf
