@@ -58,8 +58,14 @@ def sequence(tmp_path_factory) -> Path:
     return write_tum_layout(generate_sequence(cfg), tmp_path_factory.mktemp("seq") / "synthetic")
 
 
+def is_atomic_temp(name: str) -> bool:
+    """An atomic write's hidden ``.<name>.tmp<pid>`` that a SIGKILL left before its rename."""
+    return name.startswith(".") and ".tmp" in name
+
+
 def snapshot(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file() and ".partial" not in p.name}
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())
+            if p.is_file() and ".partial" not in p.name and not is_atomic_temp(p.name)}
 
 
 @pytest.mark.slow
@@ -90,6 +96,9 @@ def test_sigkilled_vo_run_keeps_earlier_results_and_readable_partials(sequence, 
             time.sleep(0.005)
         killed = kill(proc)
         after = snapshot(out)
+        # A kill between an atomic write and its rename leaves the hidden temp file of an output, never a torn one.
+        assert all(any(name.startswith(p.split(".tmp")[0][1:]) for name in before)
+                   for p in os.listdir(out) if is_atomic_temp(p))
         if not killed or after != before:
             # Finished, or killed during the final renames: each file is the earlier one or a complete new one.
             for name in after:
