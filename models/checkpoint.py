@@ -13,8 +13,6 @@ that upgrades files of older format versions and renames old keys.
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +20,8 @@ import torch
 
 from models.config import ModelConfig
 from models.network import CameraRayTokenNet
-from vo.errors import CheckpointError, ConfigError, OutputError, missing_reason
+from vo.atomic import atomic_output
+from vo.errors import CheckpointError, ConfigError, missing_reason
 
 log = logging.getLogger(__name__)
 
@@ -56,24 +55,8 @@ def save_checkpoint(path: str | Path, model: CameraRayTokenNet, optimizer: torch
         "extra": dict(extra or {}),
         "torch_version": str(torch.__version__),
     }
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise OutputError(f"{path}: cannot write checkpoint ({e.strerror or e})") from e
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(e, OSError):
-            raise OutputError(f"{path}: cannot write checkpoint ({e.strerror or e})") from e
-        raise
-    _fsync_dir(folder)
+    with atomic_output(path, what="checkpoint") as tmp:
+        torch.save(payload, tmp)
     log.info("saved checkpoint %s (step %d)", path, step)
     return path
 
@@ -92,20 +75,6 @@ def _check_plain(obj: Any, name: str) -> None:
             _check_plain(v, f"{name}[{k!r}]")
         return
     raise ValueError(f"{name} must hold plain values (str, numbers, tensors, lists, dicts), got {type(obj).__name__}")
-
-
-def _fsync_dir(folder: Path) -> None:
-    # Make the rename durable; not every platform/filesystem lets a directory be opened.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def migrate(payload: dict[str, Any]) -> dict[str, Any]:

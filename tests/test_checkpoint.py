@@ -99,7 +99,9 @@ def test_atomic_write_leaves_no_temporary_files(trained, tmp_path, monkeypatch):
     def failing_fsync(fd):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(ckpt.os, "fsync", failing_fsync)
+    import vo.atomic
+
+    monkeypatch.setattr(vo.atomic.os, "fsync", failing_fsync)
     with pytest.raises(OutputError, match="No space left"):
         save_checkpoint(path, net, step=6)
     monkeypatch.undo()

@@ -147,7 +147,6 @@ STEPS = 12
 @pytest.mark.slow
 def test_sigkilled_vo_train_resumes_to_the_uninterrupted_weights(tmp_path):
     from models.checkpoint import load_checkpoint
-    from pipelines.cli import main as vo
 
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps(TINY))
@@ -157,7 +156,11 @@ def test_sigkilled_vo_train_resumes_to_the_uninterrupted_weights(tmp_path):
                 "--ckpt-every", "1", "--seed", "3", "--no-progress", *extra]
 
     reference = tmp_path / "ref"
-    assert vo(args(reference)) == 0
+    # In a subprocess like the killed run: the same thread count, so the same float reductions (in-process, the
+    # weights matched only when an earlier test had set torch's threads to the subprocesses' 1).
+    uninterrupted = subprocess.run([sys.executable, "-m", "pipelines.cli", *args(reference)], cwd=REPO, env=ENV,
+                                   capture_output=True, text=True, timeout=300)
+    assert uninterrupted.returncode == 0, uninterrupted.stderr
     ref = load_checkpoint(reference / "checkpoint.pt")
 
     rng = np.random.default_rng(5)

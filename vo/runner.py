@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from vo.atomic import atomic_write_text
 from vo.errors import DegenerateGeometryError, InputError, OutputError
 from vo.frames import Frame
 from vo.geometry import geodesic_angle_deg, umeyama_alignment
@@ -32,7 +33,7 @@ from vo.metrics import Alignment, TrajectoryComparison, compare_trajectories
 from vo.odometry import OdometryConfig, Trajectory, VisualOdometry, WindowEstimate, WindowEstimator
 from vo.rays import transform_rays
 from vo.readers import SequenceReader
-from vo.trajio import TrajectoryWriter, atomic_write_text, write_kitti, write_tum
+from vo.trajio import TrajectoryWriter, write_kitti, write_tum
 
 log = logging.getLogger(__name__)
 

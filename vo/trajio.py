@@ -6,12 +6,12 @@ every pose written so far; whole-file writes go through a temporary file and an 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
+from vo.atomic import atomic_write_text
 from vo.errors import InputError, OutputError, missing_reason
 from vo.geometry import check_pose, quat_xyzw_from_rotmat, rotmat_from_quat_xyzw, se3_from_Rt
 
@@ -99,19 +99,6 @@ def format_tum_line(timestamp: float, T_world_from_cam: np.ndarray) -> str:
 
 def format_kitti_line(T_world_from_cam: np.ndarray) -> str:
     return " ".join(f"{v:.9e}" for v in np.asarray(T_world_from_cam[:3, :4]).reshape(-1))
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from None
 
 
 def write_tum(path: str | Path, timestamps: np.ndarray, T_world_from_cam: np.ndarray) -> Path:

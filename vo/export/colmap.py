@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vo.atomic import atomic_write_text
 from vo.errors import ConfigError, OutputError
 from vo.frames import CameraIntrinsics
 from vo.geometry import quat_wxyz_from_rotmat, se3_inverse
@@ -91,13 +92,9 @@ def write_colmap_model(root: str | Path, intrinsics: CameraIntrinsics, images: l
     camera_lines = ["# Camera list with one line of data per camera:",
                     "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]", "# Number of cameras: 1",
                     camera_line(intrinsics)]
+    for name, lines in (("cameras.txt", camera_lines), ("images.txt", image_lines), ("points3D.txt", point_lines)):
+        atomic_write_text(model / name, "\n".join(lines) + "\n", what="the COLMAP model")
     try:
-        model.mkdir(parents=True, exist_ok=True)
-        for name, lines in (("cameras.txt", camera_lines), ("images.txt", image_lines),
-                            ("points3D.txt", point_lines)):
-            tmp = model / f".{name}.tmp{os.getpid()}"
-            tmp.write_text("\n".join(lines) + "\n")
-            os.replace(tmp, model / name)
         link = root / "images"
         if not link.exists() and not link.is_symlink() and image_root != link.resolve():
             link.symlink_to(image_root, target_is_directory=True)

@@ -8,14 +8,14 @@ pose). GTSAM writes 6 significant digits.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import gtsam
 import numpy as np
 
-from vo.errors import InputError, OutputError
+from vo.atomic import atomic_output
+from vo.errors import InputError
 
 _FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31}
 
@@ -32,15 +32,8 @@ def write_g2o(path: str | Path, measurements: Sequence[tuple[int, int, np.ndarra
     values = gtsam.Values()
     for i in sorted(estimate):
         values.insert(int(i), gtsam.Pose3(estimate[i]))
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_output(path) as tmp:
         gtsam.writeG2o(graph, values, str(tmp))
-        if not tmp.is_file():
-            raise OSError(f"GTSAM could not write {tmp}")
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"{path}: cannot write ({getattr(e, 'strerror', None) or e})") from None
     return path
 
 

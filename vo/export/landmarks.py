@@ -61,20 +61,13 @@ def merge_window_landmarks(windows: Sequence[tuple[list[int], np.ndarray, object
 
 def write_landmarks(path, landmarks: Landmarks):
     """``landmarks.npz``: ``positions`` (L, 3), ``colors`` (L, 3) uint8, ``observations`` (O, 4)."""
-    import os
     from pathlib import Path
 
-    from vo.errors import OutputError
+    from vo.atomic import atomic_output
 
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
-    try:
+    with atomic_output(path, suffix=".npz") as tmp:
         np.savez(tmp, positions=landmarks.positions, colors=landmarks.colors, observations=landmarks.observations)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from None
-    return path
+    return Path(path)
 
 
 def read_landmarks(path) -> Landmarks:

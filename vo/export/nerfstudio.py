@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from vo.atomic import atomic_write_text
 from vo.conventions import opengl_from_opencv_pose
-from vo.errors import ConfigError, OutputError
+from vo.errors import ConfigError
 from vo.frames import CameraIntrinsics
 
 
@@ -35,11 +36,4 @@ def write_transforms_json(path: str | Path, intrinsics: CameraIntrinsics, images
     folder = path.resolve().parent
     d["frames"] = [{"file_path": Path(os.path.relpath(Path(p).resolve(), folder)).as_posix(),
                     "transform_matrix": T.tolist()} for p, T in zip(images, T_gl, strict=True)]
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(d, indent=1) + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from None
-    return path
+    return atomic_write_text(path, json.dumps(d, indent=1) + "\n")

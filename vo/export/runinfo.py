@@ -8,12 +8,12 @@ undistorted them on the fly); frame k belongs to line k of ``trajectory.tum`` / 
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from vo.atomic import atomic_write_text
 from vo.errors import InputError, OutputError
 from vo.frames import CameraIntrinsics
 
@@ -52,15 +52,7 @@ def write_run_frames(out_dir: str | Path, frames: RunFrames) -> Path:
         "frames": [{"index": int(i), "timestamp": float(t), "image": None if p is None else str(p)}
                    for i, t, p in zip(frames.frame_indices, frames.timestamps, frames.images, strict=True)],
     }
-    path = Path(out_dir) / FRAMES_FILE
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(d, indent=1) + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from None
-    return path
+    return atomic_write_text(Path(out_dir) / FRAMES_FILE, json.dumps(d, indent=1) + "\n")
 
 
 def read_run_frames(run_dir: str | Path) -> RunFrames:
