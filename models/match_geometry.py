@@ -802,7 +802,8 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     :data:`CHAIN_BELOW` inliers whose every link has no rival rotation :data:`RIVAL_DEG` away supported by
     :data:`RIVAL_SHARE` of its support (:func:`vo.frontend.geometry.rival_share`). A frame of a component brings
     its component's mutual rotations along. A joined frame whose own solve against the reference agrees with its
-    rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`). Updates
+    rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`); a component's
+    frames take them only when all of them have one. Updates
     ``geometry`` in place; returns the joined frames in the order joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
@@ -850,6 +851,7 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     component = geometry.component[b].numpy().copy()
     R_component = R.copy()  # a component's frames: R_anchor_from_cam
     joined: list[int] = []
+    groups: list[list[int]] = []  # the frames joined together, as one component
     while not solved.all():
         kept, unagreed = {}, {}
         for i in np.flatnonzero(~solved).tolist():
@@ -884,8 +886,12 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
             geometry.solved[b, m], geometry.scaled[b, m], geometry.component[b, m] = True, False, 0
             solved[m] = True
             joined.append(m)
+        groups.append(mates)
         geometry.inliers[b, i] = n
     direct = {i: fit for i in joined if (fit := link(i, 0)) is not None and _agree(fit.R, R[i])}
+    # A component takes the matches' centres together or not at all: a member left to the rays' centre beside one
+    # in the matches' scale is off by the ratio of the two scales.
+    direct = {i: fit for i, fit in direct.items() if all(m in direct for g in groups if i in g for m in g)}
     _sparse_centres(geometry, b, direct, link)
     return joined
 

@@ -147,6 +147,33 @@ def test_a_lone_sparse_solve_joins_only_without_a_rival_on_kitti_seq1(vo_data, m
         assert joined == [1] and int(g.inliers[0, 1]) >= mg.CHAIN_BELOW and _rotation_errors_deg(g, truth)[1] > 15.0
 
 
+def test_a_component_takes_its_centres_together_on_kitti_seq1(vo_data):
+    """kitti_seq1's evaluation set (30, 11, 10) through the evaluation's `ours` predictor: frames 11 and 10 see
+    each other (394 inliers) but not the reference, and join as one component through 11's lone solve (135
+    inliers, 0.2° off). Only 11 has a solve against the reference that agrees; had it alone taken the matches'
+    centre, 10 would have kept the rays' centre in other units (centre errors measured 0.40, 0.02, 0.40 of the
+    sequence's scale). Taken together or not at all, every centre is within 0.05 (measured 0.03) and every
+    relative rotation within 1°."""
+    import numpy as np
+
+    from models.data import DataOptions, load_eval_scenes
+    from models.evaluation import build_predictors, predictor_batch
+    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
+
+    path = vo_data / "kitti_seq1"
+    if not path.is_dir():
+        pytest.skip(f"{path} not present")
+    predictors, _, model = build_predictors(None, None, False, "cpu")
+    scene = load_eval_scenes(f"seq:{path}", model.cfg.image_size, options=DataOptions(), min_frames=8).scenes[0]
+    rows = np.array([[2, 1, 0]])  # into the window of frames 10, 11, 30
+    window = scene.window(np.array([10, 11, 30]))
+    T_gt = window.T_world_from_cam[rows]
+    T = np.asarray(predictors[0](predictor_batch(predictors[0], window, rows, T_gt, "pad", {}))["ours"])
+    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3], scene_scale(scene.T_world_from_cam[:, :3, 3]))
+    assert centres.max() < 0.05, centres
+    assert relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]).max() < 1.0
+
+
 FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
 
 
