@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from vo.geometry import se3_from_Rt, se3_inverse, so3_exp
-from vo.posegraph import GraphConfig, PoseGraph
+from vo.graph.posegraph import GraphConfig, PoseGraph
 
 WINDOW = 8
 MAX_GAP = 5

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vo.export.recording import ImageEncoding, Recorder, RecorderOptions
 from vo.frames import CameraIntrinsics
-from vo.recording import ImageEncoding, Recorder, RecorderOptions
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -88,8 +88,8 @@ def bench_calls(n: int = 60) -> None:
 
 def _one_run(seq: Path, rrd: Path | None, out: Path) -> tuple[float, float, float, int]:
     """(total s, s inside the recorder, .rrd MiB, frames) of one OpenCV-ORB VO run."""
+    from vo.frontend.opencv import FeatureKind, OpenCVWindowEstimator
     from vo.odometry import OdometryConfig
-    from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
     from vo.readers import open_sequence
     from vo.runner import run_sequence
 

@@ -14,7 +14,7 @@ Steps:
 2. The viewer that ships with rerun-sdk starts headless (no window, ``--headless --renderer vulkan``),
    listening on 127.0.0.1 only.
 3. The recording's chunks are streamed into it (``RecordingStream.send_chunks``), followed by a blueprint for
-   the picture: the layout of :func:`vo.recording.vo_blueprint` without the views this recording has no data
+   the picture: the layout of :func:`vo.export.recording.vo_blueprint` without the views this recording has no data
    for, side panels collapsed, the 3D eye framing the trajectory, line widths in UI points.
 4. Time cursor on the last frame; once the picture stops changing (chunks in, notifications faded) the
    viewer takes the screenshot (``rerun.experimental.ViewerClient``).

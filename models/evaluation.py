@@ -164,7 +164,7 @@ class SlotMeanPredictor:
 
 
 class OpenCVPredictor:
-    """The project's classical window estimator (:class:`vo.opencv_frontend.OpenCVWindowEstimator`, SIFT) on
+    """The project's classical window estimator (:class:`vo.frontend.opencv.OpenCVWindowEstimator`, SIFT) on
     the same sets, at ``image_size`` (larger than the network's input: features need the pixels; evaluation
     scenes are held at twice the network's input size)."""
 
@@ -175,7 +175,7 @@ class OpenCVPredictor:
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         from vo.frames import CameraIntrinsics, Frame
-        from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+        from vo.frontend.opencv import FeatureKind, OpenCVWindowEstimator
 
         images = (batch["images"].numpy().transpose(0, 1, 3, 4, 2) * 255 + 0.5).astype(np.uint8)  # (B, N, S, S, 3)
         K = batch["K"].double().numpy()
@@ -558,7 +558,7 @@ def evaluate_checkpoint(source: str, checkpoint: str | Path | None = None, *,
     description["data"] = scenes.description
     recorder = None
     if record is not None:
-        from vo.recording import Recorder
+        from vo.export.recording import Recorder
 
         recorder = Recorder(record, application_id="vo-eval", recording_name=str(source))
     try:

@@ -456,7 +456,7 @@ def _train(opts: TrainOptions, info: DistInfo, on_step) -> TrainResult:
         out_dir.mkdir(parents=True, exist_ok=True)
         metrics = _MetricsFile(out_dir / METRICS_NAME, step0)
         if opts.record is not None:
-            from vo.recording import Recorder
+            from vo.export.recording import Recorder
 
             recorder = Recorder(opts.record, application_id="vo-train", recording_name=out_dir.name)
         if opts.progress:

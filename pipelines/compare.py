@@ -1,7 +1,7 @@
 """``vo compare EST GT``: score a trajectory file against ground truth (ATE, RPE), print a table, write JSON / PNG.
 
 With a pose graph (``graph.g2o``) as EST, every edge's relative-pose measurement is scored instead (rotation in
-degrees, translation in % of the edge length; :mod:`vo.graph_errors`), the worst edges are listed, and the same
+degrees, translation in % of the edge length; :mod:`vo.graph.edge_errors`), the worst edges are listed, and the same
 edges between the solved poses are summarised (``solved`` in the JSON). GT is then a
 sequence that ``vo run`` reads (its ground truth by frame index), a KITTI pose file (line k = frame k), or a TUM
 file matched by the timestamps of the ``frames.json`` beside the graph.
@@ -118,7 +118,7 @@ def compare_graph(args: argparse.Namespace) -> int:
     from vo.errors import ConfigError, OutputError
     from vo.export.g2o import read_g2o
     from vo.geometry import relative_pose
-    from vo.graph_errors import edge_errors, scale_to_estimate
+    from vo.graph.edge_errors import edge_errors, scale_to_estimate
 
     if args.worst < 0:
         raise ConfigError(f"--worst must be >= 0, got {args.worst}")
@@ -146,7 +146,7 @@ def compare_graph(args: argparse.Namespace) -> int:
 
 
 def format_edge_table(errors, worst: int, by: str) -> str:
-    """The terminal summary of :class:`vo.graph_errors.EdgeErrors`: statistics and the worst edges."""
+    """The terminal summary of :class:`vo.graph.edge_errors.EdgeErrors`: statistics and the worst edges."""
     s = errors.stats()
     lines = [f"{len(errors.edges)} edges with ground truth at both ends ({errors.skipped} without), graph scale "
              f"{errors.scale:.6g} per ground-truth unit",
@@ -197,7 +197,7 @@ def main(args: argparse.Namespace) -> int:
             raise OutputError(f"{args.json}: cannot write ({e.strerror or e})") from None
         print(f"wrote {args.json}")
     if args.plot:
-        from vo.plots import plot_trajectory_comparison
+        from vo.export.plots import plot_trajectory_comparison
 
         plot_trajectory_comparison(comparison, args.plot, title=f"{args.est.name} vs {args.gt.name}")
         print(f"wrote {args.plot}")

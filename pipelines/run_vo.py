@@ -149,9 +149,9 @@ def main(args: argparse.Namespace) -> int:
 
     from pipelines.compare import format_table
     from vo.api import run_vo
+    from vo.graph.posegraph import GraphConfig
     from vo.metrics import Alignment
     from vo.odometry import KeyframePolicy, OdometryConfig, SigmaMode
-    from vo.posegraph import GraphConfig
     from vo.readers import open_sequence
 
     check_arguments(args)

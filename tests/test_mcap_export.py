@@ -10,8 +10,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from rerun.chunk import McapReader
 
 from vo.errors import InputError, OutputError
+from vo.export.mcap import McapPoseWriter, ns_from_seconds, read_mcap_poses, seconds_from_ns
 from vo.geometry import se3_from_Rt, so3_exp
-from vo.mcap_export import McapPoseWriter, ns_from_seconds, read_mcap_poses, seconds_from_ns
 
 M = 50
 

@@ -224,7 +224,7 @@ def test_unwritable_output_fails_before_the_run(synthetic_sequence, tmp_path, ca
 
 
 def test_opencv_frontend_on_synthetic_sequence(tmp_path):
-    from vo.opencv_frontend import FeatureKind, OpenCVWindowEstimator
+    from vo.frontend.opencv import FeatureKind, OpenCVWindowEstimator
 
     seq = generate_sequence(SynthConfig(scene=SceneKind.TRAJECTORY, frames=48, width=320, height=240, seed=3))
     write_tum_layout(seq, tmp_path / "seq")

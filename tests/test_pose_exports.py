@@ -20,7 +20,7 @@ from vo.export.g2o import read_g2o, write_g2o
 from vo.export.nerfstudio import write_transforms_json
 from vo.frames import CameraIntrinsics
 from vo.geometry import relative_pose, se3_from_Rt, se3_inverse, so3_exp
-from vo.graph_errors import edge_errors, scale_to_estimate
+from vo.graph.edge_errors import edge_errors, scale_to_estimate
 from vo.readers import open_sequence
 from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 from vo.trajio import read_tum

@@ -9,7 +9,7 @@ import pytest
 
 from vo.errors import SolverError
 from vo.geometry import rotation_angle, se3_from_Rt, se3_inverse, so3_exp, umeyama_alignment
-from vo.posegraph import GraphConfig, Huber, PoseGraph
+from vo.graph.posegraph import GraphConfig, Huber, PoseGraph
 
 
 def random_chain(rng: np.random.Generator, n: int, rot=0.1, trans=0.3, step=(0.0, 0.0, 0.0)) -> np.ndarray:

@@ -18,10 +18,8 @@ from rerun.error_utils import RerunWarning
 from rrd_rows import read_rows, with_component
 
 from vo.errors import OutputError
-from vo.frames import CameraIntrinsics
-from vo.geometry import se3_from_Rt
-from vo.mcap_export import ns_from_seconds, seconds_from_ns
-from vo.recording import (
+from vo.export.mcap import ns_from_seconds, seconds_from_ns
+from vo.export.recording import (
     COLOR_GRAPH_LOOP,
     COLOR_GRAPH_ODOMETRY,
     GT_ALPHA,
@@ -33,6 +31,8 @@ from vo.recording import (
     moment_field_rgb,
     repair_rrd,
 )
+from vo.frames import CameraIntrinsics
+from vo.geometry import se3_from_Rt
 
 REPO = Path(__file__).resolve().parents[1]
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -419,7 +419,7 @@ def test_stream_to_live_viewer_and_file(tmp_path):
 KILLED_RUN = """
 import sys, time
 import numpy as np
-from vo.recording import Recorder, RecorderOptions
+from vo.export.recording import Recorder, RecorderOptions
 from vo.frames import CameraIntrinsics
 intr = CameraIntrinsics(80.0, 80.0, 47.5, 31.5, 96, 64)
 rec = Recorder(sys.argv[1], options=RecorderOptions(flush_interval_s=0.0))

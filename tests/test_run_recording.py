@@ -18,7 +18,7 @@ from rerun.chunk import RrdReader
 from rrd_rows import read_rows, with_component
 
 from pipelines.cli import main as vo_main
-from vo.mcap_export import TF_TOPIC, ns_from_seconds, read_mcap_poses
+from vo.export.mcap import TF_TOPIC, ns_from_seconds, read_mcap_poses
 from vo.synth import SceneKind, SynthConfig, generate_sequence, write_tum_layout
 from vo.trajio import read_tum
 

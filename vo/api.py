@@ -139,8 +139,8 @@ def build_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
 
 
 def _window_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
+    from vo.frontend.opencv import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
     from vo.odometry import GroundTruthEstimator
-    from vo.opencv_frontend import FeatureKind, GeometrySolver, TrackWindowEstimator, WindowConfig
 
     if options.kind is Frontend.ORACLE:
         return GroundTruthEstimator(options.window or 8), "oracle"
@@ -235,9 +235,9 @@ def run_vo(
     the frames as the run saw them (undistorted, written to ``out_dir/images``) rather than the input files. ``alignment``: of the comparison
     with ground truth. ``progress``: anything with ``update(n)`` (a tqdm bar), called per frame.
     """
+    from vo.export.mcap import McapPoseWriter
     from vo.export.poses import write_run_exports
-    from vo.mcap_export import McapPoseWriter
-    from vo.recording import Recorder
+    from vo.export.recording import Recorder
     from vo.runner import partial_path, publish, run_sequence
 
     reader = sequence if isinstance(sequence, SequenceReader) else open_sequence(sequence)
@@ -282,7 +282,7 @@ def run_vo(
     if mcap is not None:
         outputs["mcap"] = mcap
     if result.comparison is not None:
-        from vo.plots import plot_trajectory_comparison
+        from vo.export.plots import plot_trajectory_comparison
 
         png = out_dir / "comparison.png"
         plot_trajectory_comparison(result.comparison, partial_path(png), title=f"{reader.name} ({model_name})")

@@ -1,6 +1,6 @@
 """Trajectory metrics (ATE, RPE, as evo defines them) and the camera-set metrics of the pose-estimation protocol.
 
-Pure numpy maths: no file I/O, no plotting (see :mod:`vo.plots` and ``vo compare``). No function modifies the
+Pure numpy maths: no file I/O, no plotting (see :mod:`vo.export.plots` and ``vo compare``). No function modifies the
 arrays passed to it.
 
 Trajectory metrics follow evo (Grupp, github.com/MichaelGrupp/evo) to the last digit, so numbers computed here

@@ -30,8 +30,8 @@ import numpy as np
 from vo.errors import ConfigError, InputError
 from vo.frames import Frame
 from vo.geometry import relative_pose, se3_from_Rt, se3_inverse, so3_exp, so3_log
+from vo.graph.posegraph import GraphConfig, PoseGraph
 from vo.normalize import normalize_sequence
-from vo.posegraph import GraphConfig, PoseGraph
 
 log = logging.getLogger(__name__)
 

@@ -45,7 +45,7 @@ class RunResult:
     summary: dict[str, Any]
     out_dir: Path
     edges: list[tuple[int, int]] = field(default_factory=list)
-    graph: Any = None  # the final vo.posegraph.PoseGraph (measurements and solution, for graph.g2o)
+    graph: Any = None  # the final vo.graph.posegraph.PoseGraph (measurements and solution, for graph.g2o)
     # (frame indices, T_win_from_cam (N, 4, 4), WindowLandmarks) of every window whose front-end triangulated
     landmarks: list = field(default_factory=list)
 
@@ -143,7 +143,7 @@ def _record_final(rec, traj: Trajectory, odo: VisualOdometry, ground_truth: dict
 
 
 def _record_edge_errors(rec, odo: VisualOdometry, ground_truth: dict[int, np.ndarray]) -> None:
-    from vo.graph_errors import edge_errors, scale_to_estimate
+    from vo.graph.edge_errors import edge_errors, scale_to_estimate
 
     estimate = odo.estimate
     try:

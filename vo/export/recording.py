@@ -39,9 +39,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from vo.errors import InputError, OutputError
+from vo.export.mcap import ns_from_seconds
 from vo.frames import CameraIntrinsics
 from vo.geometry import check_finite, check_shape
-from vo.mcap_export import ns_from_seconds
 
 logger = logging.getLogger(__name__)
 
@@ -451,7 +451,7 @@ class Recorder:
     def log_edge_errors(self, positions: Mapping[int, np.ndarray], edges: Sequence[tuple[int, int]],
                         rotation_deg: np.ndarray, translation_pct: np.ndarray, severity: np.ndarray) -> None:
         """Per-edge errors against ground truth: ``world/graph/edges`` coloured green (0) → yellow → red
-        (``severity`` (E,) in [0, 1], see :meth:`vo.graph_errors.EdgeErrors.severity`), and the time series
+        (``severity`` (E,) in [0, 1], see :meth:`vo.graph.edge_errors.EdgeErrors.severity`), and the time series
         ``metrics/graph/rotation_deg`` and ``metrics/graph/translation_pct`` on the ``edge`` timeline (edge k
         at k, in graph order). ``edges`` (E,) with ``rotation_deg``, ``translation_pct`` (E,)."""
         P = {int(k): np.asarray(v, dtype=np.float64) for k, v in positions.items()}
