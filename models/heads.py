@@ -155,9 +155,8 @@ class PoseHead(nn.Module):
             R0 = procrustes(d, patch_rays.double())  # (B, N, 3, 3) R_world_from_cam
             c0 = camera_centre_from_rays(rays)  # (B, N, 3)
             if geometry is not None:
-                dev = R0.device
                 R0 = geometry.rotations(R0)
-                c0 = torch.where(geometry.scaled.to(dev)[..., None], geometry.centres.to(c0), c0)
+                c0 = geometry.centres_given(c0)
             q0 = quat_wxyz_from_rotmat(R0).to(quat_res)
         return F.normalize(quat_multiply_wxyz(q0, quat_res), dim=-1, eps=1e-8), c0.to(t_res) + t_res
 

@@ -33,7 +33,11 @@ whose more cells give a chance solution more inliers): on wide baselines a few d
 solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38 inliers). At a finer octave the same pair's
 solve at the coarser one is a second solve too: their cells differ, and mostly so do their chance solutions
 (new_tsukuba's (5, 61): 23 inliers 2.9° off at 512², 41 inliers 0.4° off at 1024²; kitti_seq1's lone weak solves
-6–101° off were 14–101° apart across octaves, though ngp_fox's (52, 7) was 51.8° and 51.5° off at both). Frames the
+6–101° off were 14–101° apart across octaves, though ngp_fox's (52, 7) was 51.8° and 51.5° off at both). A weak
+frame whose rotation is kept through a located frame j takes its centre from that solve, scaled by j's cells in
+3-D tracked into it (a weak direct solve is no anchor of scale); where too few track (the cells j shares with the
+reference out of the frame's view), the solve still gives the half-line from j that its centre lies on, and the
+rays' centre is projected onto it (:meth:`MatchGeometry.centres_given`). Frames the
 reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
 by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
@@ -126,8 +130,15 @@ class MatchGeometry:
     # (B, N, N, 3, 3) float64: R_j_from_i of every pair (i, j) the solve fitted, kept or not (NaN elsewhere), for
     # the next finer octave to confirm its weak solves by (``match_geometry(coarse_R_pair=…)``)
     R_pair: torch.Tensor
+    # (B, N, 2, 3) float64: the half-line ``(origin, unit direction)`` a frame's centre lies on where its solve
+    # gives the direction but not the distance (NaN elsewhere; :meth:`centres`)
+    centre_line: torch.Tensor | None = None
 
-    FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component", "R_pair")
+    FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component", "R_pair", "centre_line")
+
+    def __post_init__(self) -> None:
+        if self.centre_line is None:
+            self.centre_line = torch.full((*self.centres.shape[:2], 2, 3), float("nan"), dtype=torch.float64)
 
     @property
     def determined(self) -> torch.Tensor:
@@ -156,6 +167,18 @@ class MatchGeometry:
         for name in MatchGeometry.FIELDS:
             getattr(self, name)[b] = getattr(fine, name)[0]
         return True
+
+    def centres_given(self, c_rays: torch.Tensor) -> torch.Tensor:
+        """Every frame's centre (B, N, 3) given the rays' conversion ``c_rays`` (same shape): the solve's where it
+        is scaled; where only its direction is solved, the rays' centre projected onto that half-line
+        (:attr:`centre_line`: never farther from a true centre on it than the rays' own); the rays' elsewhere."""
+        scaled = self.scaled.to(c_rays.device)[..., None]
+        line = self.centre_line.to(c_rays)
+        origin, direction = line[..., 0, :], line[..., 1, :]
+        on_line = torch.isfinite(line).flatten(-2).all(dim=-1)[..., None] & ~scaled
+        along = ((c_rays - origin) * direction).sum(dim=-1, keepdim=True).clamp_min(0)
+        out = torch.where(on_line, origin + along * direction, c_rays)
+        return torch.where(scaled, self.centres.to(c_rays), out)
 
     def rotations(self, R_rays: torch.Tensor) -> torch.Tensor:
         """``R_world_from_cam`` (B, N, 3, 3) of every frame given the rays' conversion ``R_rays`` (same shape): the
@@ -423,6 +446,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
     inliers = np.zeros((B, N), np.int64)
     component = np.full((B, N), -1, np.int64)
     R_pair = np.full((B, N, N, 3, 3), np.nan)
+    line = np.full((B, N, 2, 3), np.nan)
     coarse = None if coarse_R_pair is None else coarse_R_pair.detach().double().cpu().numpy()
     for b in range(B):
 
@@ -586,7 +610,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, tracked, grey[b], Ks[b]).items():
             if n > inliers[b, i] or not scaled[b, i]:
                 R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
-                R_reg[i] = R_i
+                R_reg[i], c_reg[i] = R_i, c_i
                 solved[b, i] = scaled[b, i] = True
                 registered.append(i)
         # A weak rotation (no registration located the frame) is kept only when two independent solves agree:
@@ -594,6 +618,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # composed through each registered frame; the best-seen one the coarser octave confirms, else the best-seen
         # of an agreeing pair; with none, the best-seen one if it has at least TRUST_INLIERS (and ``confirm_weak``
         # is off), else the rays' conversion. A frame with no solve takes a confirmed candidate only.
+        points: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # registered frame → its triangulated cells
         for i in range(1, N):
             if i in registered or inliers[b, i] >= CHAIN_BELOW or (not solved[b, i] and coarse is None):
                 continue
@@ -601,7 +626,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             for j in [0] + registered[1:]:
                 fit = fits.get(i) if j == 0 else pair(i, j)
                 if fit is not None:
-                    cand = (fit.inliers, R_reg[j] @ fit.R, j == 0)  # R_ref_from_i, direct or via j
+                    cand = (fit.inliers, R_reg[j] @ fit.R, j == 0, j)  # R_ref_from_i, direct or via j
                     candidates.append(cand)
                     if confirmed(i, j, fit):
                         sure.append(cand)
@@ -616,6 +641,21 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             R_out[b, i], inliers[b, i], solved[b, i] = agreed[1], agreed[0], True
             if not agreed[2]:  # composed: the direct solve's centre is not this rotation's
                 c_out[b, i], scaled[b, i] = 0.0, False
+            if not scaled[b, i]:
+                # Scaled through a located frame j; a weak direct solve (j = 0) is no anchor of scale, as above
+                # (kitti_seq1's (31, 49, 46): a 29-inlier direct solve scaled took centres 0.01–0.04 → 0.06–0.13 off).
+                j = agreed[3]
+                fit = pair(i, j) if j else fits[i]
+                path = None
+                if j:
+                    if j not in points:
+                        points[j] = _triangulated_cells(j, registered, R_reg, c_reg, tracked, Ks[b])
+                    path = _centre_through(i, j, fit, points[j], matches(j, i), refine, R_reg[j], c_reg[j], Ks[b],
+                                           cell_uv, Wc)
+                if path is not None:
+                    c_out[b, i], scaled[b, i] = path, True
+                elif fit.parallax >= MIN_PARALLAX_PX:  # the direction from j is solved, not the distance
+                    line[b, i] = c_reg[j], R_reg[j] @ fit.t
         component[b, solved[b]] = 0
         for k, members in enumerate(_components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked,
                                                 grey[b], Ks[b]), start=1):
@@ -624,9 +664,10 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
+            line[b, :, 0] /= extent
     return MatchGeometry(torch.from_numpy(R_out), torch.from_numpy(c_out), torch.from_numpy(solved),
                          torch.from_numpy(scaled), torch.from_numpy(inliers), torch.from_numpy(component),
-                         torch.from_numpy(R_pair))
+                         torch.from_numpy(R_pair), torch.from_numpy(line))
 
 
 def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.ndarray, Ks: np.ndarray
@@ -710,9 +751,8 @@ def _agree(R_a: np.ndarray, R_b: np.ndarray) -> bool:
     return float(geodesic_angle_deg(R_a, R_b)) < CONFIRM_DEG
 
 
-def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]], alone: int | None = TRUST_INLIERS
-                    ) -> tuple[int, np.ndarray, bool] | None:
-    """The solve to keep among a weak frame's ``(inliers, R_ref_from_cam, direct)`` candidates: the best-seen of
+def agreed_rotation(candidates: list[tuple], alone: int | None = TRUST_INLIERS) -> tuple | None:
+    """The solve to keep among a weak frame's ``(inliers, R_ref_from_cam, direct, …)`` candidates: the best-seen of
     the best-seen pair that agrees within :data:`CONFIRM_DEG`, else the best-seen one if it has at least
     ``alone`` inliers (None: never on its own), else None."""
     ranked = sorted(candidates, key=lambda cand: -cand[0])
@@ -720,6 +760,50 @@ def agreed_rotation(candidates: list[tuple[int, np.ndarray, bool]], alone: int |
         if any(_agree(a[1], c[1]) for c in ranked[k + 1:]):
             return a
     return ranked[0] if ranked and alone is not None and ranked[0][0] >= alone else None
+
+
+def _centre_through(i: int, j: int, fit: _PairFit | None, points_j: tuple[np.ndarray, np.ndarray], m_ji, refine,
+                    R_j: np.ndarray, c_j: np.ndarray, Ks: np.ndarray, cell_uv: np.ndarray, Wc: int
+                    ) -> np.ndarray | None:
+    """Frame i's centre (reference frame, window units) through its solve ``fit`` against the registered frame j
+    (pose ``R_j``, ``c_j``): j's cells in 3-D, ``points_j`` (:func:`_triangulated_cells`), tracked into i
+    (:func:`_track_seeded`), triangulated again on the solve's unit baseline; the median ratio of their known depths
+    in j to these (over at least :data:`MIN_SHARED_DEPTHS`) scales the solve's translation. Or None.
+    Tracked, not matched: the cells j matches with the reference and with i can be nearly disjoint sets
+    (new_tsukuba's (5, 61, 88) at 1024²: 55 and 77 of 61's cells, 2 in common), and without it i kept the rays'
+    centre, 0.60 of the sequence's scale off, with every rotation within 0.4°."""
+    from vo.frontend.geometry import triangulate
+
+    cells, X = points_j
+    if fit is None or fit.parallax < MIN_PARALLAX_PX or len(cells) < MIN_SHARED_DEPTHS:
+        return None
+    uv_j = cell_uv[cells]
+    uv_i, ok = _track_seeded(j, i, uv_j, m_ji, refine, Wc)
+    T_i_from_j = se3_inverse(se3_from_Rt(fit.R, fit.t))
+    x_j, x_i = _bearings(uv_j[ok], Ks[j]), _bearings(uv_i[ok], Ks[i])
+    X_unit, good = triangulate(np.eye(3), T_i_from_j, x_j, x_i, min_angle_deg=MIN_TRIANGULATION_DEG)  # in j
+    X_i = X_unit @ T_i_from_j[:3, :3].T + T_i_from_j[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err_j = np.linalg.norm(X_unit[:, :2] / X_unit[:, 2:] - x_j, axis=1) * Ks[j][0, 0]
+        err_i = np.linalg.norm(X_i[:, :2] / X_i[:, 2:] - x_i, axis=1) * Ks[i][0, 0]
+    good &= (err_j < INLIER_PX) & (err_i < INLIER_PX)
+    z_known = ((X[ok] - c_j) @ R_j)[:, 2]  # depths in frame j: R_j_from_ref (X − c_j)
+    good &= z_known > 0
+    if good.sum() < MIN_SHARED_DEPTHS:
+        return None
+    return c_j + R_j @ (float(np.median(z_known[good] / X_unit[good, 2])) * fit.t)  # t: i's centre in j
+
+
+def _track_seeded(j: int, i: int, uv_j: np.ndarray, m_ji, refine, Wc: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``uv_j`` (M, 2) of frame j found in frame i, ``(uv_i, ok)``: ``refine(j, i, uv_j, seeds)``
+    (Lucas–Kanade) seeded by the displacement of the j → i descriptor match ``m_ji`` = ``(cells_j, centres_j,
+    uv_i)`` of the cell each lies in (elsewhere the median one)."""
+    cells_j, centres_j, uv_i_cells = m_ji
+    flow = dict(zip(cells_j.tolist(), uv_i_cells - centres_j, strict=True))  # j-cell → displacement into i
+    cell_of = (np.floor(uv_j[:, 1] / XFEAT_STRIDE) * Wc + np.floor(uv_j[:, 0] / XFEAT_STRIDE)).astype(int)
+    median_flow = np.median(uv_i_cells - centres_j, axis=0) if len(cells_j) else np.zeros(2)
+    seed = uv_j + np.array([flow.get(int(c), median_flow) for c in cell_of]).reshape(-1, 2)
+    return refine(j, i, uv_j, seed)
 
 
 def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, Ks: np.ndarray
@@ -760,12 +844,7 @@ def _locate_through(i: int, j: int, fit_j: _PairFit, cells_3d: np.ndarray, X_ref
     if len(seen) < MIN_INLIERS:
         return None
     uv_j = np.array([fit_j.uv[int(cells_3d[k])] for k in seen])
-    cells_j, centres_j, uv_i_cells = m_ji
-    flow = dict(zip(cells_j.tolist(), uv_i_cells - centres_j, strict=True))  # j-cell → displacement into i
-    cell_of = (np.floor(uv_j[:, 1] / XFEAT_STRIDE) * Wc + np.floor(uv_j[:, 0] / XFEAT_STRIDE)).astype(int)
-    median_flow = np.median(uv_i_cells - centres_j, axis=0) if len(cells_j) else np.zeros(2)
-    seed = uv_j + np.array([flow.get(int(c), median_flow) for c in cell_of])
-    uv_i, ok = refine(j, i, uv_j, seed)
+    uv_i, ok = _track_seeded(j, i, uv_j, m_ji, refine, Wc)
     H, W = size
     located = _pnp(uv_i[ok], X_ref[seen][ok], Ks[i], (W, H))
     if located is None:
@@ -882,7 +961,7 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
         for m in mates:
             R[m] = R_i @ R_component[i].T @ R_component[m]
             geometry.R_world_from_cam[b, m] = torch.from_numpy(R[m])
-            geometry.centres[b, m] = 0.0
+            geometry.centres[b, m], geometry.centre_line[b, m] = 0.0, float("nan")
             geometry.solved[b, m], geometry.scaled[b, m], geometry.component[b, m] = True, False, 0
             solved[m] = True
             joined.append(m)

@@ -271,6 +271,35 @@ def test_a_component_is_turned_onto_the_rays_as_one():
     torch.testing.assert_close(R[0, 2:], R_rays[0, 2:], rtol=0, atol=1e-12)
 
 
+def test_a_centre_known_in_direction_takes_the_rays_distance_along_its_half_line():
+    """:meth:`MatchGeometry.centres_given`: a scaled frame keeps the solve's centre, a frame whose solve gives
+    only the direction from a located frame takes the rays' centre projected onto that half-line (the origin when
+    the rays put it behind), and a frame with neither keeps the rays' centre. The projection is never farther from
+    a centre on the half-line than the rays' own."""
+    from models.match_geometry import MatchGeometry
+
+    nan = float("nan")
+    centres = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]], dtype=torch.float64)
+    line = torch.full((1, 5, 2, 3), nan, dtype=torch.float64)
+    line[0, 2] = torch.tensor([[1.0, 0, 0], [0, 1, 0]])
+    line[0, 3] = torch.tensor([[1.0, 0, 0], [0, 0, 1]])
+    g = MatchGeometry(torch.eye(3, dtype=torch.float64).expand(1, 5, 3, 3), centres,
+                      torch.tensor([[True, True, True, True, False]]), torch.tensor([[True, True, False, False, False]]),
+                      torch.zeros(1, 5, dtype=torch.int64), torch.tensor([[0, 0, 0, 0, -1]]),
+                      torch.full((1, 5, 5, 3, 3), nan, dtype=torch.float64), line)
+    c_rays = torch.tensor([[[0.1, 0, 0], [0.7, 0.2, 0], [1.3, 0.5, -0.2], [0.8, 0.1, -0.4], [2.0, 3.0, 4.0]]],
+                          dtype=torch.float64)
+    c = g.centres_given(c_rays)
+    expected = torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 0.5, 0], [1, 0, 0], [2, 3, 4]], dtype=torch.float64)
+    torch.testing.assert_close(c[0], expected, rtol=0, atol=1e-12)
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        truth = torch.tensor([1.0, rng.uniform(0, 3), 0])  # on frame 2's half-line
+        c_rays[0, 2] = torch.from_numpy(rng.normal(size=3) * 2)
+        out = g.centres_given(c_rays)[0, 2]
+        assert float((out - truth).norm()) <= float((c_rays[0, 2] - truth).norm()) + 1e-12
+
+
 def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
     """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames (or
     all of them) with at least as many strong ones (≥ CHAIN_BELOW inliers) is taken whole; one that loses a strong
@@ -293,11 +322,12 @@ def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_stro
     losing = geometry([True, True, True, False], [0, CHAIN_BELOW - 1, CHAIN_BELOW - 1, 0], [0, 0, 0, -1])
     assert not coarse.take_finer(0, losing)  # one more frame, one strong frame fewer
     for name in MatchGeometry.FIELDS:
-        assert torch.equal(getattr(coarse, name), before[name]), name
+        torch.testing.assert_close(getattr(coarse, name), before[name], rtol=0, atol=0, equal_nan=True, msg=name)
     whole = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
     assert coarse.take_finer(0, whole)  # two more frames, weak, and the strong one kept
     for name in MatchGeometry.FIELDS:
-        assert torch.equal(getattr(coarse, name), getattr(whole, name)), name
+        torch.testing.assert_close(getattr(coarse, name), getattr(whole, name), rtol=0, atol=0, equal_nan=True,
+                                   msg=name)
 
     weak = geometry([True] * 4, [0, 2 * CHAIN_BELOW, CHAIN_BELOW - 1, CHAIN_BELOW - 1], [0, 0, 0, 0])
     assert not weak.take_finer(0, geometry([True, True, True, False], [0, 2 * CHAIN_BELOW, CHAIN_BELOW, 0],

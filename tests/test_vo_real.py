@@ -147,6 +147,29 @@ def test_a_lone_sparse_solve_joins_only_without_a_rival_on_kitti_seq1(vo_data, m
         assert joined == [1] and int(g.inliers[0, 1]) >= mg.CHAIN_BELOW and _rotation_errors_deg(g, truth)[1] > 15.0
 
 
+def _ours_errors(vo_data, name: str, source: str, frames: tuple[int, ...]):
+    """The evaluation's `ours` predictor on the set ``frames`` (reference first) of the real sequence ``name``:
+    ``(centre errors (N,) in the sequence's scale, relative rotation errors (N·(N−1)/2,) degrees)``."""
+    import numpy as np
+
+    from models.data import DataOptions, load_eval_scenes
+    from models.evaluation import build_predictors, predictor_batch
+    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
+
+    path = vo_data / name
+    if not path.is_dir():
+        pytest.skip(f"{path} not present")
+    predictors, _, model = build_predictors(None, None, False, "cpu")
+    scene = load_eval_scenes(f"{source}:{path}", model.cfg.image_size, options=DataOptions(), min_frames=8).scenes[0]
+    order = sorted(frames)
+    rows = np.array([[order.index(f) for f in frames]])  # into the window of the frames in order
+    window = scene.window(np.array(order))
+    T_gt = window.T_world_from_cam[rows]
+    T = np.asarray(predictors[0](predictor_batch(predictors[0], window, rows, T_gt, "pad", {}))["ours"])
+    return (camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3], scene_scale(scene.T_world_from_cam[:, :3, 3])),
+            relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]))
+
+
 def test_a_component_takes_its_centres_together_on_kitti_seq1(vo_data):
     """kitti_seq1's evaluation set (30, 11, 10) through the evaluation's `ours` predictor: frames 11 and 10 see
     each other (394 inliers) but not the reference, and join as one component through 11's lone solve (135
@@ -154,24 +177,32 @@ def test_a_component_takes_its_centres_together_on_kitti_seq1(vo_data):
     centre, 10 would have kept the rays' centre in other units (centre errors measured 0.40, 0.02, 0.40 of the
     sequence's scale). Taken together or not at all, every centre is within 0.05 (measured 0.03) and every
     relative rotation within 1°."""
-    import numpy as np
-
-    from models.data import DataOptions, load_eval_scenes
-    from models.evaluation import build_predictors, predictor_batch
-    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
-
-    path = vo_data / "kitti_seq1"
-    if not path.is_dir():
-        pytest.skip(f"{path} not present")
-    predictors, _, model = build_predictors(None, None, False, "cpu")
-    scene = load_eval_scenes(f"seq:{path}", model.cfg.image_size, options=DataOptions(), min_frames=8).scenes[0]
-    rows = np.array([[2, 1, 0]])  # into the window of frames 10, 11, 30
-    window = scene.window(np.array([10, 11, 30]))
-    T_gt = window.T_world_from_cam[rows]
-    T = np.asarray(predictors[0](predictor_batch(predictors[0], window, rows, T_gt, "pad", {}))["ours"])
-    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3], scene_scale(scene.T_world_from_cam[:, :3, 3]))
+    centres, rotations = _ours_errors(vo_data, "kitti_seq1", "seq", (30, 11, 10))
     assert centres.max() < 0.05, centres
-    assert relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]).max() < 1.0
+    assert rotations.max() < 1.0, rotations
+
+
+def test_a_frame_solved_through_a_located_one_takes_its_scale_on_new_tsukuba(vo_data):
+    """new_tsukuba's evaluation set (25, 58, 89): 89's rotation is kept through frame 58 (53 inliers at 1024²), so
+    its direct solve's centre is not this rotation's. 58's cells in 3-D, tracked into 89 and triangulated again on
+    that solve's unit baseline, give the distance (:func:`models.match_geometry._centre_through`); with the rays'
+    centre for 89 the set's centre errors were 0.47, 0.03, 0.47 of the sequence's scale, now all under 0.05
+    (measured 0.006, 0.016, 0.010), every relative rotation within 3° (measured 2.6°)."""
+    centres, rotations = _ours_errors(vo_data, "new_tsukuba", "seq", (25, 58, 89))
+    assert centres.max() < 0.05, centres
+    assert rotations.max() < 3.0, rotations
+
+
+def test_a_centre_known_in_direction_only_stays_on_its_half_line_on_new_tsukuba(vo_data):
+    """new_tsukuba's evaluation set (5, 61, 88): 61 is solved against the reference on 41 inliers (at 1024²) and
+    seeds the scale; 88 only through 61 (77 inliers), and the cells 61 shares with the reference are out of 88's
+    view (1 of 28 tracks into it), so the three views fix 88's direction from 61 but not its distance. With the
+    rays' centre for 88 the set's centre errors were 0.60, 0.03, 0.60 of the sequence's scale; projected onto
+    that half-line (:meth:`MatchGeometry.centres_given`) they are all under 0.2 (measured 0.00, 0.14, 0.14), with
+    every relative rotation within 1° (measured 0.4°)."""
+    centres, rotations = _ours_errors(vo_data, "new_tsukuba", "seq", (5, 61, 88))
+    assert centres.max() < 0.2, centres
+    assert rotations.max() < 1.0, rotations
 
 
 FOX_ROWS = (64, 18, 32, 34, 21, 24, 27, 17)  # an ngp_fox evaluation set: two far frames (32, 34), five well seen
