@@ -131,7 +131,7 @@ class MatchGeometry:
     # the next finer octave to confirm its weak solves by (``match_geometry(coarse_R_pair=…)``)
     R_pair: torch.Tensor
     # (B, N, 2, 3) float64: the half-line ``(origin, unit direction)`` a frame's centre lies on where its solve
-    # gives the direction but not the distance (NaN elsewhere; :meth:`centres`)
+    # gives the direction but not the distance (NaN elsewhere; :meth:`centres_given`)
     centre_line: torch.Tensor | None = None
 
     FIELDS = ("R_world_from_cam", "centres", "solved", "scaled", "inliers", "component", "R_pair", "centre_line")
@@ -769,9 +769,10 @@ def _centre_through(i: int, j: int, fit: _PairFit | None, points_j: tuple[np.nda
     (pose ``R_j``, ``c_j``): j's cells in 3-D, ``points_j`` (:func:`_triangulated_cells`), tracked into i
     (:func:`_track_seeded`), triangulated again on the solve's unit baseline; the median ratio of their known depths
     in j to these (over at least :data:`MIN_SHARED_DEPTHS`) scales the solve's translation. Or None.
-    Tracked, not matched: the cells j matches with the reference and with i can be nearly disjoint sets
-    (new_tsukuba's (5, 61, 88) at 1024²: 55 and 77 of 61's cells, 2 in common), and without it i kept the rays'
-    centre, 0.60 of the sequence's scale off, with every rotation within 0.4°."""
+    Tracked, not matched: the cells j matches with the reference and with i need not be the same ones (new_tsukuba's
+    (5, 61, 88) at 1024²: 55 and 77 of 61's cells, 2 in common). On its (25, 58, 89) it takes the centres from
+    0.47 to 0.016 of the sequence's scale off; on (5, 61, 88) only 1 of 28 tracks (they are out of 88's view), and
+    the half-line remains."""
     from vo.frontend.geometry import triangulate
 
     cells, X = points_j
