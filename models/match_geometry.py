@@ -762,7 +762,7 @@ def agreed_rotation(candidates: list[tuple], alone: int | None = TRUST_INLIERS) 
     return ranked[0] if ranked and alone is not None and ranked[0][0] >= alone else None
 
 
-def _centre_through(i: int, j: int, fit: _PairFit | None, points_j: tuple[np.ndarray, np.ndarray], m_ji, refine,
+def _centre_through(i: int, j: int, fit: _PairFit, points_j: tuple[np.ndarray, np.ndarray], m_ji, refine,
                     R_j: np.ndarray, c_j: np.ndarray, Ks: np.ndarray, cell_uv: np.ndarray, Wc: int
                     ) -> np.ndarray | None:
     """Frame i's centre (reference frame, window units) through its solve ``fit`` against the registered frame j
@@ -773,21 +773,12 @@ def _centre_through(i: int, j: int, fit: _PairFit | None, points_j: tuple[np.nda
     (5, 61, 88) at 1024²: 55 and 77 of 61's cells, 2 in common). On its (25, 58, 89) it takes the centres from
     0.47 to 0.016 of the sequence's scale off; on (5, 61, 88) only 1 of 28 tracks (they are out of 88's view), and
     the half-line remains."""
-    from vo.frontend.geometry import triangulate
-
     cells, X = points_j
-    if fit is None or fit.parallax < MIN_PARALLAX_PX or len(cells) < MIN_SHARED_DEPTHS:
+    if fit.parallax < MIN_PARALLAX_PX or len(cells) < MIN_SHARED_DEPTHS:
         return None
     uv_j = cell_uv[cells]
     uv_i, ok = _track_seeded(j, i, uv_j, m_ji, refine, Wc)
-    T_i_from_j = se3_inverse(se3_from_Rt(fit.R, fit.t))
-    x_j, x_i = _bearings(uv_j[ok], Ks[j]), _bearings(uv_i[ok], Ks[i])
-    X_unit, good = triangulate(np.eye(3), T_i_from_j, x_j, x_i, min_angle_deg=MIN_TRIANGULATION_DEG)  # in j
-    X_i = X_unit @ T_i_from_j[:3, :3].T + T_i_from_j[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err_j = np.linalg.norm(X_unit[:, :2] / X_unit[:, 2:] - x_j, axis=1) * Ks[j][0, 0]
-        err_i = np.linalg.norm(X_i[:, :2] / X_i[:, 2:] - x_i, axis=1) * Ks[i][0, 0]
-    good &= (err_j < INLIER_PX) & (err_i < INLIER_PX)
+    X_unit, good = _triangulated_inliers(se3_inverse(se3_from_Rt(fit.R, fit.t)), uv_j[ok], uv_i[ok], Ks[j], Ks[i])
     z_known = ((X[ok] - c_j) @ R_j)[:, 2]  # depths in frame j: R_j_from_ref (X − c_j)
     good &= z_known > 0
     if good.sum() < MIN_SHARED_DEPTHS:
@@ -807,13 +798,26 @@ def _track_seeded(j: int, i: int, uv_j: np.ndarray, m_ji, refine, Wc: int) -> tu
     return refine(j, i, uv_j, seed)
 
 
+def _triangulated_inliers(T_b_from_a: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K_a: np.ndarray,
+                          K_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points seen at ``uv_a`` (M, 2) px in frame a and ``uv_b`` in frame b, triangulated in frame a: ``(X (M, 3),
+    good (M,))``, good where seen at an angle of at least :data:`MIN_TRIANGULATION_DEG`, in front of both and
+    reprojecting within :data:`INLIER_PX` in both frames."""
+    from vo.frontend.geometry import triangulate
+
+    x_a, x_b = _bearings(uv_a, K_a), _bearings(uv_b, K_b)
+    X_a, good = triangulate(np.eye(3), T_b_from_a, x_a, x_b, min_angle_deg=MIN_TRIANGULATION_DEG)
+    X_b = X_a @ T_b_from_a[:3, :3].T + T_b_from_a[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err_a = np.linalg.norm(X_a[:, :2] / X_a[:, 2:] - x_a, axis=1) * K_a[0, 0]
+        err_b = np.linalg.norm(X_b[:, :2] / X_b[:, 2:] - x_b, axis=1) * K_b[0, 0]
+    return X_a, good & (err_a < INLIER_PX) & (err_b < INLIER_PX)
+
+
 def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, Ks: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Frame j's cells in 3-D (reference frame, window units) ``(cells (M,), X (M, 3))``, triangulated with the
-    registered partner that gives the most points seen at an angle of at least :data:`MIN_TRIANGULATION_DEG`
-    and reprojecting within :data:`INLIER_PX` in both frames."""
-    from vo.frontend.geometry import triangulate
-
+    registered partner that gives the most points (:func:`_triangulated_inliers`)."""
     best = (np.zeros(0, np.int64), np.zeros((0, 3)))
     T_ref = {k: se3_from_Rt(R[k], c[k]) for k in registered}
     for k in registered:
@@ -822,15 +826,8 @@ def _triangulated_cells(j: int, registered: list[int], R: np.ndarray, c: np.ndar
         cells, uv_j, uv_k, ok = tracked(j, k)
         if ok.sum() < MIN_INLIERS:
             continue
-        cells, uv_j, uv_k = cells[ok], uv_j[ok], uv_k[ok]
-        T_k_from_j = se3_inverse(T_ref[k]) @ T_ref[j]
-        x_j, x_k = _bearings(uv_j, Ks[j]), _bearings(uv_k, Ks[k])
-        X_j, good = triangulate(np.eye(3), T_k_from_j, x_j, x_k, min_angle_deg=MIN_TRIANGULATION_DEG)
-        X_k = X_j @ T_k_from_j[:3, :3].T + T_k_from_j[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err_j = np.linalg.norm(X_j[:, :2] / X_j[:, 2:] - x_j, axis=1) * Ks[j][0, 0]
-            err_k = np.linalg.norm(X_k[:, :2] / X_k[:, 2:] - x_k, axis=1) * Ks[k][0, 0]
-        good &= (err_j < INLIER_PX) & (err_k < INLIER_PX)
+        X_j, good = _triangulated_inliers(se3_inverse(T_ref[k]) @ T_ref[j], uv_j[ok], uv_k[ok], Ks[j], Ks[k])
+        cells = cells[ok]
         if good.sum() > len(best[0]):
             best = (cells[good], X_j[good] @ R[j].T + c[j])
     return best
