@@ -520,10 +520,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             """Points of frame j found in frame i from seeds, under the pair's :func:`turn`."""
             return refine_at(j, i, turn(j, i), uv_j, seed_i)
 
-        def pair(i: int, j: int, b: int = b) -> _PairFit | None:
-            """Frame i against frame j under the pair's :func:`turn`."""
+        def pair(i: int, j: int, record: bool = True, b: int = b) -> _PairFit | None:
+            """Frame i against frame j under the pair's :func:`turn`; ``record``: kept in ``R_pair`` for the next
+            octave (not a solve asked only to check another)."""
             fit = pair_at(i, j, turn(j, i))
-            if fit is not None:
+            if fit is not None and record:
                 R_pair[b, i, j] = fit.R
             return fit
 
@@ -607,7 +608,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         R_reg, c_reg = R_out[b].copy(), c_out[b].copy()
         for i, (R_i, c_i) in reg_pose.items():
             R_reg[i], c_reg[i] = R_i, c_i
-        for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, tracked, grey[b], Ks[b]).items():
+        for i, (R_i, c_i, n) in _register_rest(N, registered, R_reg, c_reg, tracked, pair, grey[b], Ks[b]).items():
             if n > inliers[b, i] or not scaled[b, i]:
                 R_out[b, i], c_out[b, i], inliers[b, i] = R_i, c_i, n
                 R_reg[i], c_reg[i] = R_i, c_i
@@ -698,20 +699,26 @@ def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.nda
         R, c = np.tile(np.eye(3), (N, 1, 1)), np.zeros((N, 3))
         R[i], c[i] = fit.R, fit.t  # frame i in the anchor j's frame, unit baseline
         members = {j: (np.eye(3), fit.inliers), i: (fit.R, fit.inliers)}
-        grown = _register_rest(N, [j, i], R, c, tracked, grey, Ks, candidates=[k for k in pending if k not in members])
+        grown = _register_rest(N, [j, i], R, c, tracked, pair, grey, Ks,
+                               candidates=[k for k in pending if k not in members])
         members.update({k: (R_k, n) for k, (R_k, _, n) in grown.items()})
         out.append(members)
         pending = [k for k in pending if k not in members]
     return out
 
 
-def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, grey: np.ndarray,
+def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, pair, grey: np.ndarray,
                    Ks: np.ndarray, candidates: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
     """Incremental registration of the ``candidates`` (default: the frames not in ``registered``, whose poses
     ``R`` (N, 3, 3) ``R_ref_from_cam`` and centres ``c`` (N, 3) are known, in window units): the pending frame
     with the most refined matches to a registered one is located by PnP on that frame's triangulated cells, then
     joins it; until none is left or none can be located. ``tracked(j, i)`` gives frame j's cells found in i,
-    refined: ``(cells_j, uv_j, uv_i, ok)``. Returns ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
+    refined: ``(cells_j, uv_j, uv_i, ok)``; ``pair(i, k, record=False)`` frame i's two-view solve against frame
+    k (:class:`_PairFit`, ``R = R_k_from_i``) or None. A location on under :data:`TRUST_INLIERS` PnP inliers is kept
+    only where a two-view solve against a registered frame, composed, agrees with it (:data:`CONFIRM_DEG`): an
+    orbit's far frames are located on 12–18 inliers, right or 92–143° off, and the wrong ones disagree with every
+    solve (a held-out orbit's: 90.5–93.6° from all five, one of 176 inliers). Returns ``{frame: (R_ref_from_cam,
+    centre, PnP inliers)}``."""
     R, c = R.copy(), c.copy()
     registered = list(registered)
     pending = [i for i in range(N) if i not in registered] if candidates is None else list(candidates)
@@ -737,7 +744,8 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
         if keep.sum() < MIN_INLIERS:
             continue
         located = _pnp(uv_i[keep], np.array([lookup[p] for p in cells_j[keep].tolist()]), Ks[i], (W, H))
-        if located is None:
+        if located is None or (located[2] < TRUST_INLIERS and not any(
+                (fit := pair(i, k, record=False)) is not None and _agree(R[k] @ fit.R, located[0]) for k in registered)):
             continue
         R[i], c[i] = located[0], located[1]
         out[i] = (located[0], located[1], located[2])

@@ -223,6 +223,24 @@ def test_match_geometry_registers_an_orbits_far_side_through_its_neighbours():
     assert centre.max() < 0.06, centre  # measured up to 0.031
 
 
+def test_a_far_frame_located_on_few_points_is_kept_only_where_a_two_view_solve_agrees():
+    """A held-out orbit's set at 512²: frames 0 and 1 (175° and 166° round from the reference) are located by PnP
+    on 18 and 17 inliers, 106° and 92° off, and every two-view solve disagrees with those locations (one of 176
+    inliers by 90°). Unconfirmed, they are not kept: frame 0 is located again, on 47 inliers, and frame 1 takes
+    its rotation through a 176-inlier solve against a located frame; every frame is solved, within 5°."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    frames = [10, 8, 12, 11, 0, 7, 5, 1]
+    window = SyntheticScene(10000, 512, 16, "object").window(frames)
+    g = _geometry(window, np.stack(window.images), turns=True)
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert min(_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in (4, 7)) > 160.0
+    assert bool(g.solved.all())
+    rot = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 8)]
+    assert max(rot) < 5.0, rot  # measured up to 4.6° (frame 0); 106.4° and 92.3° when located unconfirmed
+
+
 def test_frames_out_of_the_references_sight_keep_their_mutual_rotations():
     """An orbit's reference and three views 134–166° round from it: the reference shares no cell with them, but
     they see each other, so they form a component (seeded by their best pair, grown by PnP) whose mutual
