@@ -27,7 +27,8 @@ other frames are registered through its located pose, which fits the 3-D referen
 pose (an orbit's far side, out of the reference's sight) are registered one by one through the frames that have one:
 a registered frame's cells triangulated against its best registered partner, tracked into the frame, PnP (with no
 well-seen frame, a direct solve of at least 40 inliers seeds this, except at a finer octave, where it must be
-confirmed as below). A weak solve (under 80 inliers) nothing registered is kept only when a second, independent
+confirmed as below); a location on under 40 PnP inliers is kept only where a two-view solve against a registered
+frame agrees with it. A weak solve (under 80 inliers) nothing registered is kept only when a second, independent
 solve (composed through a registered frame) agrees within 3°, or with at least 40 inliers (not at a finer octave,
 whose more cells give a chance solution more inliers): on wide baselines a few dozen inliers are often a wrong
 solution (kitti_seq1's evaluation windows had 16–110° errors from 12–38 inliers). At a finer octave the same pair's
