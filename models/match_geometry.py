@@ -44,7 +44,9 @@ the cells match) form a component of their own: seeded by its best pair (at leas
 by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
 by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
 through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
-supported (:func:`join_unsolved`). Frames whose solve
+supported (:func:`join_unsolved`); a joined frame left without a centre (no depths shared with a scaled frame)
+takes the point where the lines of its solves against scaled frames meet, its rotation known (two lines at least
+10° apart, the point ahead on each within 5°: ngp_fox's sets the reference barely sees). Frames whose solve
 fails (or whose centre has no scale), components included, keep the classical conversion of the predicted rays
 for their centre (and, outside a component, for their rotation), and the estimator marks them unreliable.
 Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong, not the
@@ -97,6 +99,11 @@ CONFIRM_DEG = 3.0
 # is supported by RIVAL_SHARE of its support (vo.frontend.geometry.rival_share).
 RIVAL_DEG = 15.0
 RIVAL_SHARE = 0.8
+# A solved frame left without a centre takes the point where the lines of its solves against scaled frames meet
+# (the rotations known): two lines at least LINES_MIN_DEG apart, the point ahead on each within LINES_AGREE_DEG.
+# Nearer-parallel lines (a straight road) leave the distance along them to noise.
+LINES_MIN_DEG = 10.0
+LINES_AGREE_DEG = 5.0
 RANSAC_ITERATIONS = (100, 2000)
 # A window that leaves a frame unsolved, or solved on under CHAIN_BELOW inliers, is solved again on its frames an
 # octave finer (this many times the pixels), and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells
@@ -755,6 +762,58 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     return out
 
 
+def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames: list[int], fit_of) -> list[int]:
+    """Centres of the solved, unscaled ``frames`` where the lines of their solves meet: frame i's solve against a
+    scaled frame j (``fit_of(i, j)``, :class:`_PairFit` or None) whose rotation agrees with the frames' own
+    (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0. The frame
+    whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point, ahead on
+    every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives lines to the rest. ``R`` (N, 3,
+    3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's, updated in place. Returns the frames
+    so placed, in order."""
+    pending, placed, failed = list(frames), [], set()
+    while pending:
+        best = None
+        for i in pending:
+            lines = []
+            for j in np.flatnonzero(scaled).tolist():
+                fit = fit_of(i, j) if (i, j) not in failed else None
+                if fit is not None and fit.parallax >= MIN_PARALLAX_PX and float(
+                        geodesic_angle_deg(fit.R, R[j].T @ R[i])) < LINES_AGREE_DEG:
+                    lines.append((c[j], R[j] @ fit.t))
+                else:
+                    failed.add((i, j))
+            point = _meet(lines)
+            if point is not None and (best is None or point[1] > best[2]):
+                best = i, point[0], point[1]
+        if best is None:
+            break
+        i, c[i], _ = best
+        scaled[i] = True
+        pending.remove(i)
+        placed.append(i)
+    return placed
+
+
+def _meet(lines: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, float] | None:
+    """The least-squares point of half-lines ``(origin (3,), unit direction (3,))`` and the widest angle between
+    two of them (degrees), or None where they span under :data:`LINES_MIN_DEG`; a line the point is not ahead on
+    within :data:`LINES_AGREE_DEG` is dropped (the worst first) and the point found again without it."""
+    while len(lines) >= 2:
+        d = np.array([ln[1] for ln in lines])
+        spread = float(np.degrees(np.arccos(np.clip(np.abs(d @ d.T), 0.0, 1.0))).max())
+        if spread < LINES_MIN_DEG:
+            return None
+        P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # (L, 3, 3): away from each line
+        o = np.array([ln[0] for ln in lines])
+        point = np.linalg.solve(P.sum(axis=0), np.einsum("lij,lj->i", P, o))
+        ahead = point - o
+        cos = np.einsum("li,li->l", ahead, d) / np.maximum(np.linalg.norm(ahead, axis=1), 1e-12)
+        if (cos >= np.cos(np.radians(LINES_AGREE_DEG))).all():
+            return point, spread
+        lines = [ln for k, ln in enumerate(lines) if k != int(np.argmin(cos))]
+    return None
+
+
 def _agree(R_a: np.ndarray, R_b: np.ndarray) -> bool:
     """Two rotations within :data:`CONFIRM_DEG`."""
     return float(geodesic_angle_deg(R_a, R_b)) < CONFIRM_DEG
@@ -979,6 +1038,10 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     # in the matches' scale is off by the ratio of the two scales.
     direct = {i: fit for i, fit in direct.items() if all(m in direct for g in groups if i in g for m in g)}
     _sparse_centres(geometry, b, direct, link)
+    scaled, centres = geometry.scaled[b].numpy(), geometry.centres[b].numpy()  # views: updated in place
+    if _centres_from_lines(geometry.R_world_from_cam[b].numpy(), centres, scaled, [i for i in joined if not scaled[i]],
+                           link):
+        centres /= np.linalg.norm(centres, axis=-1).max()
     return joined
 
 

@@ -318,6 +318,39 @@ def test_a_centre_known_in_direction_takes_the_rays_distance_along_its_half_line
         assert float((out - truth).norm()) <= float((c_rays[0, 2] - truth).norm()) + 1e-12
 
 
+def test_a_centre_is_placed_where_the_lines_of_its_solves_meet():
+    """:func:`models.match_geometry._centres_from_lines`: an unscaled frame takes the point where the lines of its
+    solves against scaled frames meet, exactly where they are exact; a line 30° off is dropped; a frame placed
+    gives lines to the rest; a solve whose rotation disagrees by 20° gives no line, and lines under
+    LINES_MIN_DEG apart (a straight road) place nothing."""
+    from models.match_geometry import _centres_from_lines, _PairFit
+    from vo.geometry import so3_exp
+
+    rng = np.random.default_rng(3)
+    R = np.stack([np.eye(3)] + [so3_exp(rng.normal(size=3) * 0.3) for _ in range(6)])
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [0.2, 0.9, 0.1], [0.6, 0.5, 0.8], [-0.4, 0.7, 0.3], [3, 0, 0],
+                      [0.5, -0.5, 0.5]])
+    c = np.where(np.arange(7)[:, None] < 3, truth, 0.0)
+    scaled = np.arange(7) < 3
+
+    def fit_of(i: int, j: int) -> _PairFit | None:
+        if i == 5 and j > 1 or i == 6 and j > 1:  # 5: only the road's two lines; 6: one line and a wrong turn
+            return None
+        t = R[j].T @ (truth[i] - truth[j])
+        R_ji = R[j].T @ R[i]
+        if (i, j) == (4, 2):
+            t = so3_exp(np.array([0.0, 0, np.radians(30)])) @ t
+        if (i, j) == (6, 1):
+            R_ji = so3_exp(np.array([np.radians(20), 0, 0])) @ R_ji
+        return _PairFit(R_ji, t / np.linalg.norm(t), {}, {}, 10.0, 100)
+
+    placed = _centres_from_lines(R, c, scaled, [3, 4, 5, 6], fit_of)
+    assert sorted(placed) == [3, 4]
+    np.testing.assert_allclose(c[[3, 4]], truth[[3, 4]], rtol=0, atol=1e-9)
+    assert scaled.tolist() == [True] * 5 + [False, False]
+    np.testing.assert_array_equal(c[5:], 0.0)
+
+
 def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
     """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames (or
     all of them) with at least as many strong ones (≥ CHAIN_BELOW inliers) is taken whole; one that loses a strong

@@ -246,3 +246,26 @@ def test_a_window_with_an_unsolved_frame_is_solved_again_finer_as_often_as_asked
     assert est.reliable.tolist() == [True] * 5 + [False] + [True] * 2
     with pytest.raises(ValueError, match="finer_octaves must be ≥ 0"):
         NetworkWindowEstimator(model, finer_octaves=-1)
+
+
+def test_an_object_window_the_reference_barely_sees_takes_its_centres_where_the_lines_meet(vo_data):
+    """ngp_fox's evaluation set (52, 66, 7, 46, 33, 34, 43, 10) through the evaluation's path (octaves and the
+    sparse join): the reference sees only two of its frames, the other five join through LighterGlue with no
+    depths shared with the scaled frames. Their centres come from where the lines of their solves against scaled
+    frames meet: every centre within 0.1 of the scene's scale (measured 0.017–0.047; before, 0.13–0.94, the five
+    at the rays' centres), every rotation within 6° (measured 0.9–4.5°)."""
+    from models.data import load_eval_scenes
+    from models.evaluation import build_predictors, predictor_batch
+    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
+
+    predictors, _, model = build_predictors(None, None, False, "cpu")
+    scene = load_eval_scenes(f"nerf:{vo_data / 'ngp_fox'}", model.cfg.image_size).scenes[0]
+    order = np.array([52, 66, 7, 46, 33, 34, 43, 10])
+    window = scene.window(order)
+    T_gt = window.T_world_from_cam[None]
+    p = predictors[0]
+    T = np.asarray(p(predictor_batch(p, window, np.arange(8)[None], T_gt, "pad", {}))["ours"])
+    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3],
+                                   scene_scale(np.asarray(scene.T_world_from_cam)[:, :3, 3]))
+    assert centres.max() < 0.1, centres
+    assert relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]).max() < 6.0
