@@ -765,24 +765,18 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
 def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames: list[int], fit_of) -> list[int]:
     """Centres of the solved, unscaled ``frames`` where the lines of their solves meet: frame i's solve against a
     scaled frame j (``fit_of(i, j)``, :class:`_PairFit` or None) whose rotation agrees with the frames' own
-    (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0. The frame
-    whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point, ahead on
-    every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives lines to the rest. ``R`` (N, 3,
-    3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's, updated in place. Returns the frames
-    so placed, in order."""
-    pending, placed, failed = list(frames), [], set()
+    (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0.
+    The frame whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point,
+    ahead on every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives
+    lines to the rest. ``R`` (N, 3, 3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's,
+    updated in place. Returns the frames so placed, in order."""
+    pending, placed = list(frames), []
     while pending:
         best = None
         for i in pending:
-            lines = []
-            for j in np.flatnonzero(scaled).tolist():
-                fit = fit_of(i, j) if (i, j) not in failed else None
-                if fit is not None and fit.parallax >= MIN_PARALLAX_PX and float(
-                        geodesic_angle_deg(fit.R, R[j].T @ R[i])) < LINES_AGREE_DEG:
-                    lines.append((c[j], R[j] @ fit.t))
-                else:
-                    failed.add((i, j))
-            point = _meet(lines)
+            fits = {j: fit_of(i, j) for j in np.flatnonzero(scaled).tolist()}  # fit_of memoises its solves
+            point = _meet([(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
+                           and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)])
             if point is not None and (best is None or point[1] > best[2]):
                 best = i, point[0], point[1]
         if best is None:
@@ -814,9 +808,9 @@ def _meet(lines: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, float
     return None
 
 
-def _agree(R_a: np.ndarray, R_b: np.ndarray) -> bool:
-    """Two rotations within :data:`CONFIRM_DEG`."""
-    return float(geodesic_angle_deg(R_a, R_b)) < CONFIRM_DEG
+def _agree(R_a: np.ndarray, R_b: np.ndarray, within_deg: float = CONFIRM_DEG) -> bool:
+    """Two rotations within ``within_deg`` (:data:`CONFIRM_DEG`)."""
+    return float(geodesic_angle_deg(R_a, R_b)) < within_deg
 
 
 def agreed_rotation(candidates: list[tuple], alone: int | None = TRUST_INLIERS) -> tuple | None:
