@@ -44,9 +44,12 @@ the cells match) form a component of their own: seeded by its best pair (at leas
 by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
 by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
 through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
-supported (:func:`join_unsolved`); a joined frame left without a centre (no depths shared with a scaled frame)
-takes the point where the lines of its solves against scaled frames meet, its rotation known (two lines at least
-10° apart, the point ahead on each within 5°: ngp_fox's sets the reference barely sees). Frames whose solve
+supported (:func:`join_unsolved`). A solved frame still without a centre (joined, or an orbit's far side solved
+through a frame it shares no depths with) takes the point where the lines it lies on meet, its rotation known
+(:func:`place_on_lines`): its sparse solves against scaled frames, its half-line from the cells' solve, and, where
+the scaled frames' optical axes all point within 10° of one point (an object), the line back along its own axis
+from that point (two lines at least 10° apart, the point ahead on each within 5°: ngp_fox's sets the reference
+barely sees, the synthetic orbits' far sides). Frames whose solve
 fails (or whose centre has no scale), components included, keep the classical conversion of the predicted rays
 for their centre (and, outside a component, for their rotation), and the estimator marks them unreliable.
 Everything runs in float64 on the CPU without gradient: the head learns what this geometry gets wrong, not the
@@ -99,11 +102,16 @@ CONFIRM_DEG = 3.0
 # is supported by RIVAL_SHARE of its support (vo.frontend.geometry.rival_share).
 RIVAL_DEG = 15.0
 RIVAL_SHARE = 0.8
-# A solved frame left without a centre takes the point where the lines of its solves against scaled frames meet
-# (the rotations known): two lines at least LINES_MIN_DEG apart, the point ahead on each within LINES_AGREE_DEG.
+# A solved frame left without a centre takes the point where the lines it lies on meet (the rotations known): two
+# lines at least LINES_MIN_DEG apart, the point ahead on each within LINES_AGREE_DEG.
 # Nearer-parallel lines (a straight road) leave the distance along them to noise.
 LINES_MIN_DEG = 10.0
 LINES_AGREE_DEG = 5.0
+# Where the optical axes of at least LOOK_AT_FRAMES scaled frames all point within LOOK_AT_DEG of one point (an
+# object-centric window: the synthetic orbits' cameras look 1.5–7° off their object's centre), a frame's centre also
+# lies back along its own axis from it: one more line.
+LOOK_AT_FRAMES = 3
+LOOK_AT_DEG = 10.0
 RANSAC_ITERATIONS = (100, 2000)
 # A window that leaves a frame unsolved, or solved on under CHAIN_BELOW inliers, is solved again on its frames an
 # octave finer (this many times the pixels), and again up to FINER_OCTAVES octaves: a 35–45° turn that 8-px cells
@@ -762,10 +770,15 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     return out
 
 
-def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames: list[int], fit_of) -> list[int]:
+def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames: list[int], fit_of,
+                        given: dict[int, list[tuple[np.ndarray, np.ndarray]]] | None = None,
+                        look_at: np.ndarray | None = None) -> list[int]:
     """Centres of the solved, unscaled ``frames`` where the lines of their solves meet: frame i's solve against a
     scaled frame j (``fit_of(i, j)``, :class:`_PairFit` or None) whose rotation agrees with the frames' own
-    (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0.
+    (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0;
+    ``given`` adds a frame's half-lines ``(origin, unit direction)`` known otherwise (the cells' solve,
+    :attr:`MatchGeometry.centre_line`), and ``look_at`` (3,), the point the scaled frames look at
+    (:func:`_look_at`), the half-line back along each frame's optical axis from it.
     The frame whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point,
     ahead on every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives
     lines to the rest. ``R`` (N, 3, 3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's,
@@ -775,8 +788,12 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
         best = None
         for i in pending:
             fits = {j: fit_of(i, j) for j in np.flatnonzero(scaled).tolist()}  # fit_of memoises its solves
-            point = _meet([(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
-                           and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)])
+            lines = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
+                     and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)]
+            lines += (given or {}).get(i, [])
+            if look_at is not None:
+                lines.append((look_at, -R[i][:, 2]))
+            point = _meet(lines)
             if point is not None and (best is None or point[1] > best[2]):
                 best = i, point[0], point[1]
         if best is None:
@@ -788,10 +805,30 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
     return placed
 
 
-def _meet(lines: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, float] | None:
+def _look_at(R: np.ndarray, c: np.ndarray, scaled: np.ndarray) -> np.ndarray | None:
+    """The point (3,) that the optical axes of the scaled frames all point at, within :data:`LOOK_AT_DEG`
+    (an object's centre; at least :data:`LOOK_AT_FRAMES` frames, spread as :func:`_meet` asks), or None: a walk's
+    axes are near parallel, and frames looking elsewhere leave no such point. ``R`` (N, 3, 3) ``R_ref_from_cam``,
+    ``c`` (N, 3), ``scaled`` (N,)."""
+    lines = [(c[j], R[j][:, 2]) for j in np.flatnonzero(scaled).tolist()]
+    if len(lines) < LOOK_AT_FRAMES or (met := _meet(lines, LOOK_AT_DEG)) is None \
+            or (_cos_ahead(met[0], lines) < np.cos(np.radians(LOOK_AT_DEG))).any():  # _meet dropped a line
+        return None
+    return met[0]
+
+
+def _cos_ahead(point: np.ndarray, lines: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """(L,) cosine of the angle between each half-line ``(origin, unit direction)`` and the way to ``point``."""
+    o, d = np.array([ln[0] for ln in lines]), np.array([ln[1] for ln in lines])
+    ahead = point - o
+    return np.einsum("li,li->l", ahead, d) / np.maximum(np.linalg.norm(ahead, axis=1), 1e-12)
+
+
+def _meet(lines: list[tuple[np.ndarray, np.ndarray]], ahead_deg: float = LINES_AGREE_DEG
+          ) -> tuple[np.ndarray, float] | None:
     """The least-squares point of half-lines ``(origin (3,), unit direction (3,))`` and the widest angle between
     two of them (degrees), or None where they span under :data:`LINES_MIN_DEG`; a line the point is not ahead on
-    within :data:`LINES_AGREE_DEG` is dropped (the worst first) and the point found again without it."""
+    within ``ahead_deg`` is dropped (the worst first) and the point found again without it."""
     while len(lines) >= 2:
         d = np.array([ln[1] for ln in lines])
         spread = float(np.degrees(np.arccos(np.clip(np.abs(d @ d.T), 0.0, 1.0))).max())
@@ -800,9 +837,8 @@ def _meet(lines: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, float
         P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # (L, 3, 3): away from each line
         o = np.array([ln[0] for ln in lines])
         point = np.linalg.solve(P.sum(axis=0), np.einsum("lij,lj->i", P, o))
-        ahead = point - o
-        cos = np.einsum("li,li->l", ahead, d) / np.maximum(np.linalg.norm(ahead, axis=1), 1e-12)
-        if (cos >= np.cos(np.radians(LINES_AGREE_DEG))).all():
+        cos = _cos_ahead(point, lines)
+        if (cos >= np.cos(np.radians(ahead_deg))).all():
             return point, spread
         lines = [ln for k, ln in enumerate(lines) if k != int(np.argmin(cos))]
     return None
@@ -942,8 +978,9 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     :data:`RIVAL_SHARE` of its support (:func:`vo.frontend.geometry.rival_share`). A frame of a component brings
     its component's mutual rotations along. A joined frame whose own solve against the reference agrees with its
     rotation also takes that solve's centre, scaled as the cells' are (:func:`_sparse_centres`); a component's
-    frames take them only when all of them have one. Updates
-    ``geometry`` in place; returns the joined frames in the order joined.
+    frames take them only when all of them have one; the window's solved frames still without one are then placed
+    on their lines (:func:`place_on_lines`). Updates ``geometry`` in place; returns the joined frames in the order
+    joined.
 
     Why: the cells match by mutual nearest neighbours, which fail on wide baselines that a learned matcher reading
     both frames at once still bridges: on the pairs of new_tsukuba's first ten N = 3 evaluation sets at 512²,
@@ -959,23 +996,9 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     solved = geometry.solved[b].numpy().copy()
     if solved.all():
         return []
-    grey, Ks = _grey(images), K.detach().double().cpu().numpy()
-    size = tuple(grey.shape[-2:])
-    feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    links: dict[tuple[int, int], _PairFit | None] = {}
-    matched: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # link → (uv in i, uv in j) px
+    link = _SparseLinks(images, K, matcher)
+    matched, Ks = link.matched, link.Ks
     alone: dict[tuple[int, int], bool] = {}
-
-    def link(i: int, j: int) -> _PairFit | None:
-        """Frame i against frame j on the sparse matches (R = R_j_from_i; depths keyed by j's keypoints)."""
-        if (i, j) not in links:
-            for k in (i, j):
-                if k not in feats:
-                    feats[k] = matcher.features(grey[k])
-            pairs = matcher.match(feats[j], feats[i], size, size)  # [keypoint of j, keypoint of i]
-            matched[i, j] = (feats[i][0][pairs[:, 1]], feats[j][0][pairs[:, 0]])
-            links[i, j] = _solve_pair(*matched[i, j], Ks[i], Ks[j], pairs[:, 0])
-        return links[i, j]
 
     def stands_alone(i: int, j: int) -> bool:
         """Link i → j may be trusted without a second solve: CHAIN_BELOW inliers and no rival rotation."""
@@ -1032,11 +1055,60 @@ def join_unsolved(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torc
     # in the matches' scale is off by the ratio of the two scales.
     direct = {i: fit for i, fit in direct.items() if all(m in direct for g in groups if i in g for m in g)}
     _sparse_centres(geometry, b, direct, link)
-    scaled, centres = geometry.scaled[b].numpy(), geometry.centres[b].numpy()  # views: updated in place
-    if _centres_from_lines(geometry.R_world_from_cam[b].numpy(), centres, scaled, [i for i in joined if not scaled[i]],
-                           link):
-        centres /= np.linalg.norm(centres, axis=-1).max()
+    place_on_lines(geometry, b, link)
     return joined
+
+
+class _SparseLinks:
+    """One window's frames against each other on sparse matches: ``matcher``
+    (:class:`vo.frontend.xfeat.LighterGlueMatcher`) on ``images`` (N, 3, H, W) in [0, 1] with ``K`` (N, 3, 3) in
+    their pixels. ``link(i, j)``: frame i against frame j (:class:`_PairFit`, R = R_j_from_i, depths keyed by j's
+    keypoints; None where unsolved), memoised; :attr:`matched` keeps each link's matches (uv in i, uv in j) px."""
+
+    def __init__(self, images: torch.Tensor, K: torch.Tensor, matcher) -> None:
+        self.grey, self.Ks, self.matcher = _grey(images), K.detach().double().cpu().numpy(), matcher
+        self.feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.fits: dict[tuple[int, int], _PairFit | None] = {}
+        self.matched: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, i: int, j: int) -> _PairFit | None:
+        if (i, j) not in self.fits:
+            for k in (i, j):
+                if k not in self.feats:
+                    self.feats[k] = self.matcher.features(self.grey[k])
+            size = tuple(self.grey.shape[-2:])
+            pairs = self.matcher.match(self.feats[j], self.feats[i], size, size)  # [keypoint of j, keypoint of i]
+            self.matched[i, j] = (self.feats[i][0][pairs[:, 1]], self.feats[j][0][pairs[:, 0]])
+            self.fits[i, j] = _solve_pair(*self.matched[i, j], self.Ks[i], self.Ks[j], pairs[:, 0])
+        return self.fits[i, j]
+
+
+def place_on_lines(geometry: MatchGeometry, b: int, link) -> list[int]:
+    """Window ``b``'s solved frames left without a centre placed where the lines of their solves against its scaled
+    frames meet (:func:`_centres_from_lines`, ``link(i, j)`` the solves, as :class:`_SparseLinks`), the centres
+    then renormalised (the farthest at 1). Updates ``geometry`` in place; returns the frames placed, in order."""
+    scaled, centres = geometry.scaled[b].numpy(), geometry.centres[b].numpy()  # views: updated in place
+    line, R = geometry.centre_line[b].numpy(), geometry.R_world_from_cam[b].numpy()
+    pending = np.flatnonzero(geometry.solved[b].numpy() & ~scaled).tolist()
+    if not pending:
+        return []
+    given = {i: [(line[i, 0].copy(), line[i, 1].copy())] for i in pending if np.isfinite(line[i]).all()}
+    placed = _centres_from_lines(R, centres, scaled, pending, link, given, _look_at(R, centres, scaled))
+    if placed:
+        extent = np.linalg.norm(centres, axis=-1).max()
+        centres /= extent
+        line[:, 0] /= extent
+        line[placed] = np.nan
+    return placed
+
+
+def place_unscaled(geometry: MatchGeometry, b: int, images: torch.Tensor, K: torch.Tensor, matcher) -> list[int]:
+    """:func:`place_on_lines` on sparse matches (:class:`_SparseLinks` of ``images`` (N, 3, H, W), ``K``,
+    ``matcher``) for a window whose frames are all solved but some not scaled (an orbit's far side, solved through
+    a frame whose cells it shares too few depths with); returns the frames placed."""
+    if not (geometry.solved[b] & ~geometry.scaled[b]).any():
+        return []
+    return place_on_lines(geometry, b, _SparseLinks(images, K, matcher))
 
 
 def _sparse_centres(geometry: MatchGeometry, b: int, direct: dict[int, _PairFit], link) -> None:

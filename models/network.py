@@ -23,7 +23,14 @@ from models.config import ModelConfig, PoseGeometry
 from models.dit import RayDiT
 from models.encoders import build_encoder
 from models.heads import PoseHead, RayBranches, RenderHead
-from models.match_geometry import FINER_OCTAVES, FrameMemo, MatchGeometry, join_unsolved, match_geometry
+from models.match_geometry import (
+    FINER_OCTAVES,
+    FrameMemo,
+    MatchGeometry,
+    join_unsolved,
+    match_geometry,
+    place_unscaled,
+)
 from models.matching import CrossFrameMatcher, MatchEvidence
 from vo.geometry import rotmat_from_unit_quat_wxyz, se3_from_Rt
 from vo.rays import camera_directions, cameras_from_rays, patch_centres_px, rays_from_cameras
@@ -204,8 +211,9 @@ class CameraRayTokenNet(nn.Module):
         finer frames' descriptors and every pair's matches and solve for the next windows of a sequence.
         ``turns``: a pair the upright descriptors barely match is matched again with one frame turned in its
         plane (``models.match_geometry.TURNS``). ``sparse``: frames still unsolved after the last octave are
-        joined through LighterGlue's matches on the first finer octave's frames (:func:`join_unsolved`; not
-        without ``finer``)."""
+        joined through LighterGlue's matches on the first finer octave's frames (:func:`join_unsolved`), and
+        solved frames still without a centre placed where the lines they lie on meet (:func:`place_unscaled`);
+        not without ``finer``."""
         B, N = images.shape[:2]
         feats = self.encode(images.flatten(0, 1)) if features is None else features  # (B·N, 64, H/8, W/8)
         encode = (lambda x: self.encode(x.to(images.device))) if turns else None  # turned frames (models.match_geometry)
@@ -226,16 +234,19 @@ class CameraRayTokenNet(nn.Module):
                 coarse_R_pair[b] = fine.R_pair[0]
                 geometry.take_finer(b, fine)
         # The sparse matches need the pixels: only where the finer frames are given.
-        unsolved = (torch.nonzero(~geometry.solved.all(dim=1)).flatten().tolist()
-                    if sparse and finer is not None and octaves >= 1 else [])
-        if unsolved:
+        pending = (torch.nonzero(~geometry.determined.all(dim=1)).flatten().tolist()
+                   if sparse and finer is not None and octaves >= 1 else [])
+        if pending:
             frames, frames_K = finer(1)
             if self._sparse_matcher is None:
                 from vo.frontend.xfeat import LighterGlueMatcher
 
                 self._sparse_matcher = LighterGlueMatcher()
-            for b in unsolved:
-                join_unsolved(geometry, b, frames[b], frames_K[b], self._sparse_matcher)
+            for b in pending:
+                if geometry.solved[b].all():
+                    place_unscaled(geometry, b, frames[b], frames_K[b], self._sparse_matcher)
+                else:
+                    join_unsolved(geometry, b, frames[b], frames_K[b], self._sparse_matcher)
         return geometry
 
     def _encode_once(self, images: torch.Tensor, keys: Sequence[Hashable] | None, memo: FrameMemo | None

@@ -351,6 +351,94 @@ def test_a_centre_is_placed_where_the_lines_of_its_solves_meet():
     np.testing.assert_array_equal(c[5:], 0.0)
 
 
+def test_a_window_places_its_solved_frames_without_a_centre_on_their_lines_and_renormalises():
+    """:func:`models.match_geometry.place_on_lines`: every solved frame left unscaled, whether joined or solved by
+    the cells (an orbit's far side), is placed where its lines meet; the window's centres are renormalised to the
+    farthest at 1, exactly the truth's shape; a placed frame's half-line is cleared (its centre is solved), and an
+    unsolved frame is left alone."""
+    from models.match_geometry import MatchGeometry, _PairFit, place_on_lines
+    from vo.geometry import so3_exp
+
+    rng = np.random.default_rng(5)
+    N = 6
+    R = np.stack([np.eye(3)] + [so3_exp(rng.normal(size=3) * 0.4) for _ in range(N - 1)])
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [0.1, 0.8, 0.2], [2.0, 1.5, 0.5], [-0.5, 0.9, 0.4], [0.3, 0.3, 0.3]])
+    solved = np.array([True, True, True, True, True, False])
+    scaled = np.array([True, True, True, False, False, False])
+    c = np.where(scaled[:, None], truth, 0.0)
+    line = np.full((1, N, 2, 3), np.nan)
+    line[0, 3] = c[1], truth[3] - truth[1]
+    g = MatchGeometry(torch.from_numpy(R[None].copy()), torch.from_numpy(c[None].copy()),
+                      torch.from_numpy(solved[None]), torch.from_numpy(scaled[None]), torch.full((1, N), 100),
+                      torch.zeros(1, N, dtype=torch.long),
+                      torch.full((1, N, N, 3, 3), float("nan"), dtype=torch.float64), torch.from_numpy(line))
+
+    def link(i: int, j: int) -> _PairFit:
+        t = R[j].T @ (truth[i] - truth[j])
+        return _PairFit(R[j].T @ R[i], t / np.linalg.norm(t), {}, {}, 10.0, 100)
+
+    assert sorted(place_on_lines(g, 0, link)) == [3, 4]
+    extent = np.linalg.norm(truth[:5], axis=1).max()  # frame 3 is the farthest, now at 1
+    np.testing.assert_allclose(g.centres[0, :5].numpy(), truth[:5] / extent, rtol=0, atol=1e-9)
+    assert g.scaled[0].tolist() == [True] * 5 + [False]
+    assert torch.isnan(g.centre_line[0, 3]).all()
+    assert float(g.centres[0, 5].abs().max()) == 0.0
+
+
+def test_an_object_centric_window_places_a_frame_back_along_its_axis_from_the_point_its_frames_look_at():
+    """:func:`models.match_geometry.place_on_lines` on an orbit: the three scaled frames' optical axes meet at
+    the object, so a far frame with only its half-line from the cells' solve (no sparse solve) is placed where
+    that line meets the line back along its own axis from the object, exactly; a frame whose only solve is against
+    that far frame follows it. A walk's parallel axes give no such point (:func:`_look_at`), and without it the
+    far frames stay unscaled."""
+    from models.match_geometry import MatchGeometry, _look_at, _PairFit, place_on_lines
+
+    obj = np.array([0.3, -0.2, 4.0])
+
+    def looking(c: np.ndarray) -> np.ndarray:  # R_world_from_cam of a camera at c looking at obj
+        z = (obj - c) / np.linalg.norm(obj - c)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        return np.stack([x, np.cross(z, x), z], axis=1)
+
+    angles = np.radians([0.0, 30.0, 60.0, 170.0, 150.0])
+    truth = obj + 4.0 * np.stack([-np.sin(angles), 0.3 * np.cos(angles), -np.cos(angles)], axis=1)
+    truth -= truth[0]
+    obj = obj - (obj + 4.0 * np.array([0.0, 0.3, -1.0]))  # the same shift as the centres'
+    R = np.stack([looking(c) for c in truth])
+    N = len(truth)
+
+    def geometry() -> MatchGeometry:
+        scaled = np.array([True, True, True, False, False])
+        line = np.full((1, N, 2, 3), np.nan)
+        d = truth[3] - truth[1]
+        line[0, 3] = truth[1], d / np.linalg.norm(d)
+        return MatchGeometry(torch.from_numpy(R[None].copy()),
+                             torch.from_numpy(np.where(scaled[:, None], truth, 0.0)[None]),
+                             torch.ones(1, N, dtype=torch.bool), torch.from_numpy(scaled[None]), torch.full((1, N), 100),
+                             torch.zeros(1, N, dtype=torch.long),
+                             torch.full((1, N, N, 3, 3), float("nan"), dtype=torch.float64), torch.from_numpy(line))
+
+    def link(i: int, j: int) -> _PairFit | None:
+        if {i, j} != {3, 4}:
+            return None  # the far side is out of the near side's sight
+        t = R[j].T @ (truth[i] - truth[j])
+        return _PairFit(R[j].T @ R[i], t / np.linalg.norm(t), {}, {}, 10.0, 100)
+
+    g = geometry()
+    np.testing.assert_allclose(_look_at(R, truth, np.arange(N) < 3), obj, rtol=0, atol=1e-9)
+    assert place_on_lines(g, 0, link) == [3, 4]
+    extent = np.linalg.norm(truth, axis=1).max()
+    np.testing.assert_allclose(g.centres[0].numpy(), truth / extent, rtol=0, atol=1e-9)
+    walk = np.stack([np.eye(3)] * 3)
+    assert _look_at(walk, np.array([[0.0, 0, 0], [0, 0, 1], [0.1, 0, 2]]), np.ones(3, bool)) is None
+    g = geometry()
+    R[:3] = walk  # the near side looking ahead, not at the object: nothing to place the far side by
+    g.R_world_from_cam[0, :3] = torch.from_numpy(walk)
+    assert place_on_lines(g, 0, link) == []
+    assert g.scaled[0].tolist() == [True, True, True, False, False]
+
+
 def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
     """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames (or
     all of them) with at least as many strong ones (≥ CHAIN_BELOW inliers) is taken whole; one that loses a strong
