@@ -778,24 +778,29 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
     (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0;
     ``given`` adds a frame's half-lines ``(origin, unit direction)`` known otherwise (the cells' solve,
     :attr:`MatchGeometry.centre_line`), and ``look_at`` (3,), the point the scaled frames look at
-    (:func:`_look_at`), the half-line back along each frame's optical axis from it.
+    (:func:`_look_at`), the half-line back along each frame's optical axis from it, only while no frame can be
+    placed without it.
     The frame whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point,
     ahead on every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives
     lines to the rest. ``R`` (N, 3, 3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's,
     updated in place. Returns the frames so placed, in order."""
     pending, placed = list(frames), []
     while pending:
-        best = None
+        best, measured = None, {}
         for i in pending:
             fits = {j: fit_of(i, j) for j in np.flatnonzero(scaled).tolist()}  # fit_of memoises its solves
-            lines = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
-                     and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)]
-            lines += (given or {}).get(i, [])
-            if look_at is not None:
-                lines.append((look_at, -R[i][:, 2]))
-            point = _meet(lines)
-            if point is not None and (best is None or point[1] > best[2]):
-                best = i, point[0], point[1]
+            measured[i] = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
+                           and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)]
+            measured[i] += (given or {}).get(i, [])
+        # The look-at line is a prior (the axes point only near the object): a frame takes it only when no frame
+        # can be placed on measured lines alone.
+        for prior in ([False, True] if look_at is not None else [False]):
+            for i in pending:
+                point = _meet(measured[i] + ([(look_at, -R[i][:, 2])] if prior else []))
+                if point is not None and (best is None or point[1] > best[2]):
+                    best = i, point[0], point[1]
+            if best is not None:
+                break
         if best is None:
             break
         i, c[i], _ = best
