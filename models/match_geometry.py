@@ -1111,8 +1111,6 @@ def place_unscaled(geometry: MatchGeometry, b: int, images: torch.Tensor, K: tor
     """:func:`place_on_lines` on sparse matches (:class:`_SparseLinks` of ``images`` (N, 3, H, W), ``K``,
     ``matcher``) for a window whose frames are all solved but some not scaled (an orbit's far side, solved through
     a frame whose cells it shares too few depths with); returns the frames placed."""
-    if not (geometry.solved[b] & ~geometry.scaled[b]).any():
-        return []
     return place_on_lines(geometry, b, _SparseLinks(images, K, matcher))
 
 

@@ -248,6 +248,24 @@ def test_a_window_with_an_unsolved_frame_is_solved_again_finer_as_often_as_asked
         NetworkWindowEstimator(model, finer_octaves=-1)
 
 
+def _evaluation_window_errors(source: str, order: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """One evaluation set of ``source``'s scene through the evaluation's path (octaves, the sparse stage): each
+    camera's centre error (of the scene's scale) and relative rotation error (degrees)."""
+    from models.data import load_eval_scenes
+    from models.evaluation import build_predictors, predictor_batch
+    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
+
+    predictors, _, model = build_predictors(None, None, False, "cpu")
+    scene = load_eval_scenes(source, model.cfg.image_size).scenes[0]
+    window = scene.window(np.array(order))
+    T_gt = window.T_world_from_cam[None]
+    p = predictors[0]
+    T = np.asarray(p(predictor_batch(p, window, np.arange(len(order))[None], T_gt, "pad", {}))["ours"])
+    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3],
+                                   scene_scale(np.asarray(scene.T_world_from_cam)[:, :3, 3]))
+    return centres, relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3])
+
+
 def test_an_orbits_far_side_is_placed_back_along_its_axes_from_the_point_the_near_side_looks_at():
     """A synthetic orbit's evaluation set (seed 10000, frames (10, 8, 12, 11, 0, 7, 5, 1)) through the evaluation's
     path: the cells solve every rotation (within 3°), but two far-side frames (175° and 166° from the reference)
@@ -255,20 +273,9 @@ def test_an_orbits_far_side_is_placed_back_along_its_axes_from_the_point_the_nea
     one point (the object), so each far frame's centre lies back along its own axis from it, and on its
     half-line from the frame it was solved through: every centre within 0.1 of the scene's scale (measured
     0.002–0.024; before, 0.21–1.24), every rotation within 4° (measured 0.0–2.7°)."""
-    from models.data import load_eval_scenes
-    from models.evaluation import build_predictors, predictor_batch
-    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
-
-    predictors, _, model = build_predictors(None, None, False, "cpu")
-    scene = load_eval_scenes("synthetic:10000", model.cfg.image_size).scenes[0]
-    window = scene.window(np.array([10, 8, 12, 11, 0, 7, 5, 1]))
-    T_gt = window.T_world_from_cam[None]
-    p = predictors[0]
-    T = np.asarray(p(predictor_batch(p, window, np.arange(8)[None], T_gt, "pad", {}))["ours"])
-    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3],
-                                   scene_scale(np.asarray(scene.T_world_from_cam)[:, :3, 3]))
+    centres, rotations = _evaluation_window_errors("synthetic:10000", [10, 8, 12, 11, 0, 7, 5, 1])
     assert centres.max() < 0.1, centres
-    assert relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]).max() < 4.0
+    assert rotations.max() < 4.0
 
 
 def test_an_object_window_the_reference_barely_sees_takes_its_centres_where_the_lines_meet(vo_data):
@@ -277,18 +284,6 @@ def test_an_object_window_the_reference_barely_sees_takes_its_centres_where_the_
     depths shared with the scaled frames. Their centres come from where the lines of their solves against scaled
     frames meet: every centre within 0.1 of the scene's scale (measured 0.017–0.047; before, 0.13–0.94, the five
     at the rays' centres), every rotation within 6° (measured 0.9–4.5°)."""
-    from models.data import load_eval_scenes
-    from models.evaluation import build_predictors, predictor_batch
-    from vo.metrics import camera_centre_errors, relative_rotation_errors_deg, scene_scale
-
-    predictors, _, model = build_predictors(None, None, False, "cpu")
-    scene = load_eval_scenes(f"nerf:{vo_data / 'ngp_fox'}", model.cfg.image_size).scenes[0]
-    order = np.array([52, 66, 7, 46, 33, 34, 43, 10])
-    window = scene.window(order)
-    T_gt = window.T_world_from_cam[None]
-    p = predictors[0]
-    T = np.asarray(p(predictor_batch(p, window, np.arange(8)[None], T_gt, "pad", {}))["ours"])
-    centres = camera_centre_errors(T[0, :, :3, 3], T_gt[0, :, :3, 3],
-                                   scene_scale(np.asarray(scene.T_world_from_cam)[:, :3, 3]))
+    centres, rotations = _evaluation_window_errors(f"nerf:{vo_data / 'ngp_fox'}", [52, 66, 7, 46, 33, 34, 43, 10])
     assert centres.max() < 0.1, centres
-    assert relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3]).max() < 6.0
+    assert rotations.max() < 6.0
