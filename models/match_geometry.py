@@ -778,11 +778,12 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
     (``R_jᵀ R_i`` within :data:`LINES_AGREE_DEG`) puts its centre on the half-line ``c_j + s R_j t``, s > 0;
     ``given`` adds a frame's half-lines ``(origin, unit direction)`` known otherwise (the cells' solve,
     :attr:`MatchGeometry.centre_line`), and ``look_at`` (3,), the point the scaled frames look at
-    (:func:`_look_at`), the half-line back along each frame's optical axis from it, only while no frame can be
-    placed without it.
+    (:func:`_look_at`), the half-line back along each frame's optical axis from it.
     The frame whose lines span the widest angle (at least :data:`LINES_MIN_DEG`) takes their least-squares point,
     ahead on every line it keeps within :data:`LINES_AGREE_DEG` (:func:`_meet`); it is then scaled and gives
-    lines to the rest. ``R`` (N, 3, 3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's,
+    lines to the rest. Only while no frame's lines meet does a frame take a point on one line at the distance
+    its shared depths give (:func:`_along_line`, the most shared first), and only while none has that, the
+    look-at line. ``R`` (N, 3, 3) ``R_ref_from_cam``, ``c`` (N, 3) and ``scaled`` (N,) are one window's,
     updated in place. Returns the frames so placed, in order."""
     pending, placed = list(frames), []
     while pending:
@@ -792,15 +793,22 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
             measured[i] = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
                            and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)]
             measured[i] += (given or {}).get(i, [])
-        # The look-at line is a prior (the axes point only near the object): a frame takes it only when no frame
-        # can be placed on measured lines alone.
-        for prior in ([False, True] if look_at is not None else [False]):
-            for i in pending:
-                point = _meet(measured[i] + ([(look_at, -R[i][:, 2])] if prior else []))
+        for i in pending:
+            point = _meet(measured[i])
+            if point is not None and (best is None or point[1] > best[2]):
+                best = i, point[0], point[1]
+        # One line alone: the distance along it from the depths the line's frame shares with a scaled pair.
+        for i in pending if best is None else []:
+            for j in np.flatnonzero(scaled).tolist():
+                point = _along_line(i, j, R, c, scaled, fit_of)
                 if point is not None and (best is None or point[1] > best[2]):
                     best = i, point[0], point[1]
-            if best is not None:
-                break
+        # The look-at line is a prior (the axes point only near the object): a frame takes it only when no frame
+        # can be placed on measurements.
+        for i in pending if best is None and look_at is not None else []:
+            point = _meet(measured[i] + [(look_at, -R[i][:, 2])])
+            if point is not None and (best is None or point[1] > best[2]):
+                best = i, point[0], point[1]
         if best is None:
             break
         i, c[i], _ = best
@@ -808,6 +816,27 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
         pending.remove(i)
         placed.append(i)
     return placed
+
+
+def _along_line(i: int, j: int, R: np.ndarray, c: np.ndarray, scaled: np.ndarray, fit_of
+                ) -> tuple[np.ndarray, int] | None:
+    """Frame i's centre on the line of its solve against scaled frame j (``fit_of(i, j)``, its rotation agreeing
+    within :data:`LINES_AGREE_DEG`), at the distance that the depths of j's points in it share with those in j's
+    solve against another scaled frame k, whose baseline ``|c_k − c_j|`` is known: the median ratio over at least
+    :data:`MIN_SHARED_DEPTHS` points, the k of most shared points. Returns (centre (3,), shared points) or None."""
+    fit = fit_of(i, j)
+    if fit is None or fit.parallax < MIN_PARALLAX_PX or not _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG):
+        return None
+    best = None
+    for k in np.flatnonzero(scaled).tolist():
+        baseline = float(np.linalg.norm(c[k] - c[j]))
+        ref = fit_of(k, j) if k != j and baseline > 0 else None
+        if ref is None or ref.parallax < MIN_PARALLAX_PX or not _agree(ref.R, R[j].T @ R[k], LINES_AGREE_DEG):
+            continue
+        ratios = [ref.depths[p] / z for p, z in fit.depths.items() if p in ref.depths and z > 0]
+        if len(ratios) >= MIN_SHARED_DEPTHS and (best is None or len(ratios) > best[1]):
+            best = c[j] + baseline * float(np.median(ratios)) * (R[j] @ fit.t), len(ratios)
+    return best
 
 
 def _look_at(R: np.ndarray, c: np.ndarray, scaled: np.ndarray) -> np.ndarray | None:

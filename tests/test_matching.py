@@ -439,6 +439,40 @@ def test_an_object_centric_window_places_a_frame_back_along_its_axis_from_the_po
     assert g.scaled[0].tolist() == [True, True, True, False, False]
 
 
+def test_a_centre_on_one_line_takes_its_distance_from_the_depths_it_shares_with_a_scaled_pair():
+    """:func:`models.match_geometry._centres_from_lines`, one line each: frame 3's solve against scaled frame 1
+    shares 10 of frame 1's points with frame 0's solve against it, whose baseline is known, and lands exactly on
+    its centre; frame 4 shares points only with frame 2's solve against frame 1, whose rotation is 20° off, and
+    stays unplaced."""
+    from models.match_geometry import _centres_from_lines, _PairFit
+    from vo.geometry import so3_exp
+
+    rng = np.random.default_rng(4)
+    R = np.stack([np.eye(3)] + [so3_exp(rng.normal(size=3) * 0.2) for _ in range(4)])  # R_ref_from_cam
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [0.2, 0.9, 0.1], [1.6, 0.4, 0.3], [0.5, -0.5, 0.5]])
+    c = np.where(np.arange(5)[:, None] < 3, truth, 0.0)
+    scaled = np.arange(5) < 3
+    X = rng.uniform(-1, 1, (40, 3)) + np.array([0.5, 0.2, 4.0])  # points ahead of every frame
+    seen = {0: range(0, 20), 3: range(10, 30), 2: range(30, 40), 4: range(30, 40)}  # frame 1's points per solve
+
+    def fit_of(i: int, j: int) -> _PairFit | None:
+        if j != 1 or i not in seen:
+            return None
+        baseline = np.linalg.norm(truth[i] - truth[1])
+        t = R[1].T @ (truth[i] - truth[1]) / baseline
+        z = (X[list(seen[i])] - truth[1]) @ R[1][:, 2]  # depths in frame 1
+        R_ji = R[1].T @ R[i]
+        if i == 2:
+            R_ji = so3_exp(np.array([np.radians(20), 0, 0])) @ R_ji
+        return _PairFit(R_ji, t, dict(zip(seen[i], z / baseline, strict=True)), {}, 10.0, 100)
+
+    placed = _centres_from_lines(R, c, scaled, [3, 4], fit_of)
+    assert placed == [3]
+    np.testing.assert_allclose(c[3], truth[3], rtol=0, atol=1e-9)
+    assert scaled.tolist() == [True] * 4 + [False]
+    np.testing.assert_array_equal(c[4], 0.0)
+
+
 def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
     """The octave retry's rule (:meth:`MatchGeometry.take_finer`): a finer solve that determines more frames (or
     all of them) with at least as many strong ones (≥ CHAIN_BELOW inliers) is taken whole; one that loses a strong

@@ -287,3 +287,16 @@ def test_an_object_window_the_reference_barely_sees_takes_its_centres_where_the_
     centres, rotations = _evaluation_window_errors(f"nerf:{vo_data / 'ngp_fox'}", [52, 66, 7, 46, 33, 34, 43, 10])
     assert centres.max() < 0.1, centres
     assert rotations.max() < 6.0
+
+
+def test_a_frame_on_one_line_takes_its_distance_from_the_depths_it_shares_with_a_scaled_pair(vo_data):
+    """new_tsukuba's N = 3 evaluation set (5, 61, 88) through the evaluation's path: frame 88, 47° from the
+    reference, is solved through frame 61 but not scaled, and its one line (from frame 61; its LighterGlue solve
+    against the reference is 28° off, so gives none) meets no other. Its distance along that line comes from the
+    depths of frame 61's points that it shares with the reference's solve against frame 61: every centre within
+    0.02 of the scene's scale (measured 0.001–0.005; before, both moving frames 0.141 off), every rotation within
+    2° (measured 0.4°)."""
+    centres, rotations = _evaluation_window_errors(f"seq:{vo_data / 'new_tsukuba'}", [5, 61, 88])
+    assert centres.max() < 0.02, centres
+    assert rotations.max() < 2.0
+
