@@ -822,7 +822,8 @@ def _along_line(i: int, j: int, R: np.ndarray, c: np.ndarray, scaled: np.ndarray
                 ) -> tuple[np.ndarray, int] | None:
     """Frame i's centre on the line of its solve against scaled frame j (``fit_of(i, j)``, its rotation agreeing
     within :data:`LINES_AGREE_DEG`), at the distance that the depths of j's points in it share with those in j's
-    solve against another scaled frame k, whose baseline ``|c_k − c_j|`` is known: the median ratio over at least
+    solve against another scaled frame k, whose baseline ``|c_k − c_j|`` is known (that solve's rotation and
+    direction within :data:`LINES_AGREE_DEG` of the centres'): the median ratio over at least
     :data:`MIN_SHARED_DEPTHS` points, the k of most shared points. Returns (centre (3,), shared points) or None."""
     fit = fit_of(i, j)
     if fit is None or fit.parallax < MIN_PARALLAX_PX or not _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG):
@@ -831,7 +832,9 @@ def _along_line(i: int, j: int, R: np.ndarray, c: np.ndarray, scaled: np.ndarray
     for k in np.flatnonzero(scaled).tolist():
         baseline = float(np.linalg.norm(c[k] - c[j]))
         ref = fit_of(k, j) if k != j and baseline > 0 else None
-        if ref is None or ref.parallax < MIN_PARALLAX_PX or not _agree(ref.R, R[j].T @ R[k], LINES_AGREE_DEG):
+        # The pair's solve must agree with the centres it scales by, in rotation and in direction.
+        if ref is None or ref.parallax < MIN_PARALLAX_PX or not _agree(ref.R, R[j].T @ R[k], LINES_AGREE_DEG) \
+                or _cos_ahead(c[k], [(c[j], R[j] @ ref.t)])[0] < np.cos(np.radians(LINES_AGREE_DEG)):
             continue
         ratios = [ref.depths[p] / z for p, z in fit.depths.items() if p in ref.depths and z > 0]
         if len(ratios) >= MIN_SHARED_DEPTHS and (best is None or len(ratios) > best[1]):
