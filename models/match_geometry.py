@@ -558,7 +558,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         anchor = max(moving, key=lambda i: moving[i].parallax) if moving else None
         scale: dict[int, float] = {}
         for i, ft in moving.items():
-            ratios = [fits[anchor].depths[p] / z for p, z in ft.depths.items() if p in fits[anchor].depths and z > 0]
+            ratios = _depth_ratios(fits[anchor].depths, ft.depths)
             if i == anchor or len(ratios) >= MIN_SHARED_DEPTHS:
                 scale[i] = 1.0 if i == anchor else float(np.median(ratios))
         for i, ft in fits.items():
@@ -790,8 +790,7 @@ def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames
         best, measured = None, {}
         for i in pending:
             fits = {j: fit_of(i, j) for j in np.flatnonzero(scaled).tolist()}  # fit_of memoises its solves
-            measured[i] = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if fit is not None
-                           and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG)]
+            measured[i] = [(c[j], R[j] @ fit.t) for j, fit in fits.items() if _gives_line(fit, R[j].T @ R[i])]
             measured[i] += (given or {}).get(i, [])
         for i in pending:
             point = _meet(measured[i])
@@ -826,20 +825,32 @@ def _along_line(i: int, j: int, R: np.ndarray, c: np.ndarray, scaled: np.ndarray
     direction within :data:`LINES_AGREE_DEG` of the centres'): the median ratio over at least
     :data:`MIN_SHARED_DEPTHS` points, the k of most shared points. Returns (centre (3,), shared points) or None."""
     fit = fit_of(i, j)
-    if fit is None or fit.parallax < MIN_PARALLAX_PX or not _agree(fit.R, R[j].T @ R[i], LINES_AGREE_DEG):
+    if not _gives_line(fit, R[j].T @ R[i]):
         return None
     best = None
     for k in np.flatnonzero(scaled).tolist():
         baseline = float(np.linalg.norm(c[k] - c[j]))
         ref = fit_of(k, j) if k != j and baseline > 0 else None
         # The pair's solve must agree with the centres it scales by, in rotation and in direction.
-        if ref is None or ref.parallax < MIN_PARALLAX_PX or not _agree(ref.R, R[j].T @ R[k], LINES_AGREE_DEG) \
+        if not _gives_line(ref, R[j].T @ R[k]) \
                 or _cos_ahead(c[k], [(c[j], R[j] @ ref.t)])[0] < np.cos(np.radians(LINES_AGREE_DEG)):
             continue
-        ratios = [ref.depths[p] / z for p, z in fit.depths.items() if p in ref.depths and z > 0]
+        ratios = _depth_ratios(ref.depths, fit.depths)
         if len(ratios) >= MIN_SHARED_DEPTHS and (best is None or len(ratios) > best[1]):
             best = c[j] + baseline * float(np.median(ratios)) * (R[j] @ fit.t), len(ratios)
     return best
+
+
+def _gives_line(fit: _PairFit | None, R_ji: np.ndarray) -> bool:
+    """Whether a solve puts its frame on a line: it moved (parallax) and its rotation agrees with the frames' own
+    ``R_ji`` within :data:`LINES_AGREE_DEG`."""
+    return fit is not None and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R_ji, LINES_AGREE_DEG)
+
+
+def _depth_ratios(ref: dict[int, float], depths: dict[int, float]) -> list[float]:
+    """``ref[p] / depths[p]`` over the points both solves triangulated (positive depths): one solve's scale in the
+    other's units."""
+    return [ref[p] / z for p, z in depths.items() if p in ref and z > 0]
 
 
 def _look_at(R: np.ndarray, c: np.ndarray, scaled: np.ndarray) -> np.ndarray | None:
@@ -1171,7 +1182,7 @@ def _sparse_centres(geometry: MatchGeometry, b: int, direct: dict[int, _PairFit]
     for i, fit in moving.items():
         best = None
         for depths, unit in refs:
-            ratios = [depths[p] / z for p, z in fit.depths.items() if p in depths and z > 0]
+            ratios = _depth_ratios(depths, fit.depths)
             if len(ratios) >= MIN_SHARED_DEPTHS and (best is None or len(ratios) > best[0]):
                 best = (len(ratios), unit * float(np.median(ratios)))
         if best is not None:
