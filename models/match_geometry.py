@@ -41,8 +41,9 @@ reference out of the frame's view), the solve still gives the half-line from j t
 rays' centre is projected onto it (:meth:`MatchGeometry.centres_given`). Frames the
 reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
-by the same registration, it keeps its frames' mutual rotations, and the pose head places it against the reference
-by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
+by the same registration, it keeps its frames' mutual rotations; it joins the reference's side where its frames'
+solves against that side agree (or, at the first octave, one has TRUST_INLIERS inliers; :func:`_component_link`),
+else the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
 through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
 supported (:func:`join_unsolved`). A solved frame still without a centre (joined, or an orbit's far side solved
 through a frame it shares no depths with) takes the point where the lines it lies on meet, its rotation known
@@ -595,6 +596,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 continue
             j = max(candidates, key=lambda j: len(candidates[j][0]))
             located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], refine, Ks[b], Wc, grey.shape[-2:])
+            # Few PnP inliers need a two-view solve to agree, as in _register_rest: a far frame of a held-out orbit,
+            # located on 19 of them 105.5° off, took the two frames registered through it along.
+            if located is not None and not _location_holds(i, located[0], len(located[2]), [0, *strong, *located_ids],
+                                                           R_out[b], pair):
+                located = None
             if located is not None:
                 if need and _agree(located[0], R_out[b, i]):
                     reg_pose[i] = located[:2]  # the direct solve keeps its own pose and scale
@@ -674,10 +680,16 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 elif fit.parallax >= MIN_PARALLAX_PX:  # the direction from j is solved, not the distance
                     line[b, i] = c_reg[j], R_reg[j] @ fit.t
         component[b, solved[b]] = 0
-        for k, members in enumerate(_components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked,
-                                                grey[b], Ks[b]), start=1):
+        sides = np.flatnonzero(solved[b]).tolist()  # the reference's side, before any component joins it
+        k = 0
+        for members in _components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked, grey[b],
+                                   Ks[b]):
+            R_link = _component_link(members, sides, R_out[b], pair, alone=None if confirm_weak else TRUST_INLIERS)
+            k += R_link is None
             for i, (R_i, n) in members.items():
-                R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k
+                R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k if R_link is None else 0
+                if R_link is not None:
+                    R_out[b, i], solved[b, i] = R_link @ R_i, True
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
@@ -723,6 +735,19 @@ def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.nda
     return out
 
 
+def _component_link(members: dict[int, tuple[np.ndarray, int]], sides: list[int], R: np.ndarray, pair,
+                    alone: int | None) -> np.ndarray | None:
+    """``R_ref_from_anchor`` (3, 3) of a component (``{frame: (R_anchor_from_cam, inliers)}``, :func:`_components`)
+    through the cells' solves of its frames against the reference side's ``sides`` (rotations ``R`` (N, 3, 3)
+    ``R_ref_from_cam``), kept as a weak frame's rotation is (:func:`agreed_rotation`, ``alone``), or None.
+    Turned onto the predicted rays instead, a held-out orbit's far side of three frames ended 173° off, though
+    its frames' solves against two frames of the near side (59 and 107 inliers) were 2° and 5° off."""
+    candidates = [(fit.inliers, R[j] @ fit.R @ R_i.T, False) for i, (R_i, _) in members.items() for j in sides
+                  if (fit := pair(i, j, record=False)) is not None]
+    agreed = agreed_rotation(candidates, alone=alone)
+    return None if agreed is None else agreed[1]
+
+
 def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, tracked, pair, grey: np.ndarray,
                    Ks: np.ndarray, candidates: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
     """Incremental registration of the ``candidates`` (default: the frames not in ``registered``, whose poses
@@ -730,11 +755,8 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
     with the most refined matches to a registered one is located by PnP on that frame's triangulated cells, then
     joins it; until none is left or none can be located. ``tracked(j, i)`` gives frame j's cells found in i,
     refined: ``(cells_j, uv_j, uv_i, ok)``; ``pair(i, k, record=False)`` frame i's two-view solve against frame
-    k (:class:`_PairFit`, ``R = R_k_from_i``) or None. A location on under :data:`TRUST_INLIERS` PnP inliers is kept
-    only where a two-view solve against a registered frame, composed, agrees with it (:data:`CONFIRM_DEG`): an
-    orbit's far frames are located on 12–18 inliers, right or 92–143° off, and the wrong ones disagree with every
-    solve (a held-out orbit's: 90.5–93.6° from all five, one of 176 inliers). Returns ``{frame: (R_ref_from_cam,
-    centre, PnP inliers)}``."""
+    k (:class:`_PairFit`, ``R = R_k_from_i``) or None. A location must hold (:func:`_location_holds`). Returns
+    ``{frame: (R_ref_from_cam, centre, PnP inliers)}``."""
     R, c = R.copy(), c.copy()
     registered = list(registered)
     pending = [i for i in range(N) if i not in registered] if candidates is None else list(candidates)
@@ -760,14 +782,24 @@ def _register_rest(N: int, registered: list[int], R: np.ndarray, c: np.ndarray, 
         if keep.sum() < MIN_INLIERS:
             continue
         located = _pnp(uv_i[keep], np.array([lookup[p] for p in cells_j[keep].tolist()]), Ks[i], (W, H))
-        if located is None or (located[2] < TRUST_INLIERS and not any(
-                (fit := pair(i, k, record=False)) is not None and _agree(R[k] @ fit.R, located[0]) for k in registered)):
+        if located is None or not _location_holds(i, located[0], located[2], registered, R, pair):
             continue
         R[i], c[i] = located[0], located[1]
         out[i] = (located[0], located[1], located[2])
         registered.append(i)
         pending.remove(i)
     return out
+
+
+def _location_holds(i: int, R_loc: np.ndarray, inliers: int, known: list[int], R: np.ndarray, pair) -> bool:
+    """Whether frame i's PnP location ``R_loc`` (``R_ref_from_cam``) on ``inliers`` PnP inliers is kept: on at least
+    :data:`TRUST_INLIERS`, or where a two-view solve against a frame of known pose (``known``, rotations ``R``
+    (N, 3, 3)), composed, agrees with it (:data:`CONFIRM_DEG`). An orbit's far frames are located on 12–19
+    inliers, right or 92–143° off, and the wrong ones disagree with every solve (a held-out orbit's: 90.5–93.6°
+    from all five, one of 176 inliers)."""
+    return inliers >= TRUST_INLIERS or any(
+        (fit := pair(i, k, record=False)) is not None and _agree(R[k] @ fit.R, R_loc) for k in dict.fromkeys(known)
+        if k != i)
 
 
 def _centres_from_lines(R: np.ndarray, c: np.ndarray, scaled: np.ndarray, frames: list[int], fit_of,

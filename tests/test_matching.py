@@ -241,6 +241,25 @@ def test_a_far_frame_located_on_few_points_is_kept_only_where_a_two_view_solve_a
     assert max(rot) < 5.0, rot  # measured up to 4.6° (frame 0); 106.4° and 92.3° when located unconfirmed
 
 
+def test_a_far_side_the_near_side_cannot_register_joins_it_through_its_pair_solves():
+    """A held-out orbit's set at 512²: frame 9 (166° round) is located through a near frame by PnP on 19 inliers,
+    105.5° off, and frames 7 and 11 (138° and 161°), registered through it, followed it 105.4° off. The location
+    is kept only where a two-view solve agrees, and none does; the three then form a component out of the near
+    side's sight, which joins it through its frames' solves against the near side (two of 59 and 107 inliers,
+    2.0° and 5.1° off) instead of being turned onto the rays. Every frame is solved within 12°."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    frames = [0, 7, 11, 2, 14, 15, 1, 9]
+    window = SyntheticScene(10001, 512, 16, "object").window(frames)
+    g = _geometry(window, np.stack(window.images), turns=True)
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert min(_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in (1, 2, 7)) > 135.0
+    assert bool(g.solved.all()) and bool((g.component == 0).all())
+    rot = [_rot_err_deg(g.R_world_from_cam[0, i].numpy(), T[i, :3, :3]) for i in range(1, 8)]
+    assert max(rot) < 12.0, rot  # measured up to 9.4° (frame 9); 105.5° before either rule
+
+
 def test_frames_out_of_the_references_sight_keep_their_mutual_rotations():
     """An orbit's reference and three views 134–166° round from it: the reference shares no cell with them, but
     they see each other, so they form a component (seeded by their best pair, grown by PnP) whose mutual
