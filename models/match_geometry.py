@@ -596,10 +596,12 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                 continue
             j = max(candidates, key=lambda j: len(candidates[j][0]))
             located = _locate_through(i, j, fits[j], cells_3d, X_ref, candidates[j], refine, Ks[b], Wc, grey.shape[-2:])
-            # Few PnP inliers need a two-view solve to agree, as in _register_rest: a far frame of a held-out orbit,
-            # located on 19 of them 105.5° off, took the two frames registered through it along.
-            if located is not None and not _location_holds(i, located[0], len(located[2]), [0, *strong, *located_ids],
-                                                           R_out[b], pair):
+            # At a finer octave few PnP inliers need a two-view solve to agree, as in _register_rest: a far frame of a
+            # held-out orbit, located at 512² on 19 of them 105.5° off, took the two frames registered through it
+            # along. (At the first octave kitti_seq1's forward motion locates frames right on as few, where no weak
+            # solve agrees: 6 of 28 of its road test's frames would be lost.)
+            if located is not None and confirm_weak and not _location_holds(
+                    i, located[0], len(located[2]), [0, *strong, *located_ids], R_out[b], pair):
                 located = None
             if located is not None:
                 if need and _agree(located[0], R_out[b, i]):
@@ -684,7 +686,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         k = 0
         for members in _components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked, grey[b],
                                    Ks[b]):
-            R_link = _component_link(members, sides, R_out[b], pair, alone=None if confirm_weak else TRUST_INLIERS)
+            R_link = _component_link(members, sides, R_out[b], pair, alone=None)
             k += R_link is None
             for i, (R_i, n) in members.items():
                 R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k if R_link is None else 0

@@ -104,7 +104,7 @@ def test_a_copy_of_the_reference_has_exactly_zero_flow(walk_window):
 # --------------------------------------------------------------------------------------------- match geometry
 
 
-def _geometry(window, images=None, turns: bool = False):
+def _geometry(window, images=None, turns: bool = False, confirm_weak: bool = False):
     from models.match_geometry import match_geometry
 
     net = CameraRayTokenNet(get_preset("small")).eval()
@@ -113,7 +113,8 @@ def _geometry(window, images=None, turns: bool = False):
     K = torch.from_numpy(np.broadcast_to(window.K, (len(imgs), 3, 3)).copy())[None]
     with torch.no_grad():
         desc = net.encoder(x.flatten(0, 1))
-        return match_geometry(desc.reshape(1, len(imgs), *desc.shape[1:]), x, K, encode=net.encode if turns else None)
+        return match_geometry(desc.reshape(1, len(imgs), *desc.shape[1:]), x, K, encode=net.encode if turns else None,
+                              confirm_weak=confirm_weak)
 
 
 def _rot_err_deg(Ra, Rb):
@@ -252,7 +253,7 @@ def test_a_far_side_the_near_side_cannot_register_joins_it_through_its_pair_solv
 
     frames = [0, 7, 11, 2, 14, 15, 1, 9]
     window = SyntheticScene(10001, 512, 16, "object").window(frames)
-    g = _geometry(window, np.stack(window.images), turns=True)
+    g = _geometry(window, np.stack(window.images), turns=True, confirm_weak=True)  # as the finer octave solves it
     T, _ = normalize_sequence(window.T_world_from_cam)
     assert min(_rot_err_deg(np.eye(3), T[i, :3, :3]) for i in (1, 2, 7)) > 135.0
     assert bool(g.solved.all()) and bool((g.component == 0).all())
