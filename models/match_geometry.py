@@ -42,8 +42,7 @@ rays' centre is projected onto it (:meth:`MatchGeometry.centres_given`). Frames 
 reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
 by the same registration, it keeps its frames' mutual rotations; it joins the reference's side where its frames'
-solves against that side agree (or, at the first octave, one has TRUST_INLIERS inliers; :func:`_component_link`),
-else the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
+solves against that side agree (two of them within CONFIRM_DEG; :func:`_component_link`), else the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
 through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
 supported (:func:`join_unsolved`). A solved frame still without a centre (joined, or an orbit's far side solved
 through a frame it shares no depths with) takes the point where the lines it lies on meet, its rotation known
@@ -686,7 +685,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         k = 0
         for members in _components(N, [i for i in range(N) if not solved[b, i]], pair, matches, tracked, grey[b],
                                    Ks[b]):
-            R_link = _component_link(members, sides, R_out[b], pair, alone=None)
+            R_link = _component_link(members, sides, R_out[b], pair)
             k += R_link is None
             for i, (R_i, n) in members.items():
                 R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k if R_link is None else 0
@@ -737,16 +736,16 @@ def _components(N: int, pending: list[int], pair, matches, tracked, grey: np.nda
     return out
 
 
-def _component_link(members: dict[int, tuple[np.ndarray, int]], sides: list[int], R: np.ndarray, pair,
-                    alone: int | None) -> np.ndarray | None:
+def _component_link(members: dict[int, tuple[np.ndarray, int]], sides: list[int], R: np.ndarray, pair
+                    ) -> np.ndarray | None:
     """``R_ref_from_anchor`` (3, 3) of a component (``{frame: (R_anchor_from_cam, inliers)}``, :func:`_components`)
     through the cells' solves of its frames against the reference side's ``sides`` (rotations ``R`` (N, 3, 3)
-    ``R_ref_from_cam``), kept as a weak frame's rotation is (:func:`agreed_rotation`, ``alone``), or None.
+    ``R_ref_from_cam``): the best-seen of two that agree (:func:`agreed_rotation`, never one alone), or None.
     Turned onto the predicted rays instead, a held-out orbit's far side of three frames ended 173° off, though
     its frames' solves against two frames of the near side (59 and 107 inliers) were 2° and 5° off."""
     candidates = [(fit.inliers, R[j] @ fit.R @ R_i.T, False) for i, (R_i, _) in members.items() for j in sides
                   if (fit := pair(i, j, record=False)) is not None]
-    agreed = agreed_rotation(candidates, alone=alone)
+    agreed = agreed_rotation(candidates, alone=None)
     return None if agreed is None else agreed[1]
 
 

@@ -246,8 +246,8 @@ def test_a_far_side_the_near_side_cannot_register_joins_it_through_its_pair_solv
     """A held-out orbit's set at 512²: frame 9 (166° round) is located through a near frame by PnP on 19 inliers,
     105.5° off, and frames 7 and 11 (138° and 161°), registered through it, followed it 105.4° off. The location
     is kept only where a two-view solve agrees, and none does; the three then form a component out of the near
-    side's sight, which joins it through its frames' solves against the near side (two of 59 and 107 inliers,
-    2.0° and 5.1° off) instead of being turned onto the rays. Every frame is solved within 12°."""
+    side's sight, which joins it where two of its frames' solves against the near side agree, instead of being
+    turned onto the rays (173° off in the evaluation). Every frame is solved within 12°."""
     from models.data.synthetic import SyntheticScene
     from vo.normalize import normalize_sequence
 
