@@ -41,8 +41,10 @@ reference out of the frame's view), the solve still gives the half-line from j t
 rays' centre is projected onto it (:meth:`MatchGeometry.centres_given`). Frames the
 reference's side of the window cannot reach but that see each other (an orbit's far side, across a gap wider than
 the cells match) form a component of their own: seeded by its best pair (at least TRUST_INLIERS inliers) and grown
-by the same registration, it keeps its frames' mutual rotations; it joins the reference's side where its frames'
-solves against that side agree (two of them within CONFIRM_DEG; :func:`_component_link`), else the pose head places it against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the finer octaves may join
+by the same registration, it keeps its frames' mutual rotations; it joins the reference's side where two of its
+frames' solves against that side agree within CONFIRM_DEG (:func:`_component_link`), else the pose head places it
+against the reference by the predicted rays (:meth:`MatchGeometry.rotations`). Frames still unsolved after the
+finer octaves may join
 through LighterGlue's sparse matches, where two solves agree or one of 80 inliers has no rival rotation as well
 supported (:func:`join_unsolved`). A solved frame still without a centre (joined, or an orbit's far side solved
 through a frame it shares no depths with) takes the point where the lines it lies on meet, its rotation known
@@ -688,9 +690,8 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             R_link = _component_link(members, sides, R_out[b], pair)
             k += R_link is None
             for i, (R_i, n) in members.items():
-                R_out[b, i], inliers[b, i], component[b, i] = R_i, n, k if R_link is None else 0
-                if R_link is not None:
-                    R_out[b, i], solved[b, i] = R_link @ R_i, True
+                R_out[b, i] = R_i if R_link is None else R_link @ R_i
+                inliers[b, i], component[b, i], solved[b, i] = n, k if R_link is None else 0, R_link is not None
         extent = np.linalg.norm(c_out[b], axis=-1).max()
         if extent > 0:
             c_out[b] /= extent
