@@ -17,7 +17,8 @@ already computed:
    it, mapped back), and the turn with the most confirmed matches is kept;
 3. a relative pose by PoseLib's LO-RANSAC on the bearings (each frame's own intrinsics);
 4. the scale of each frame's translation from the triangulated depths of the reference cells it shares with the
-   frame of widest baseline (the median ratio), then the sequence normalisation: the farthest centre at 1.
+   frame of widest baseline (the median ratio), or, through a chain, with the scaled frame it shares the most of,
+   then the sequence normalisation: the farthest centre at 1.
 
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it best:
 PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation composed); so
@@ -554,15 +555,12 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             return bool(np.isfinite(R).all()) and _agree(fit.R, R)
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
-        # Scales: each moving frame's depths of the reference cells against those of the widest baseline.
+        # Scales: each moving frame's depths of the reference cells against those of the widest baseline, directly
+        # or through the frames that share the most of them (_chained_scales).
         # Weak direct fits (a far view, few inliers) are no anchor: they are located through a better-seen frame.
         moving = {i: ft for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= CHAIN_BELOW}
         anchor = max(moving, key=lambda i: moving[i].parallax) if moving else None
-        scale: dict[int, float] = {}
-        for i, ft in moving.items():
-            ratios = _depth_ratios(fits[anchor].depths, ft.depths)
-            if i == anchor or len(ratios) >= MIN_SHARED_DEPTHS:
-                scale[i] = 1.0 if i == anchor else float(np.median(ratios))
+        scale = _chained_scales(moving, anchor)
         for i, ft in fits.items():
             R_out[b, i], solved[b, i], inliers[b, i] = ft.R, True, ft.inliers
             scaled[b, i] = i in scale or ft.parallax < MIN_PARALLAX_PX  # no parallax: it stays at the reference
@@ -588,6 +586,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
         # are registered through the located pose: triangulating through ngp_fox's direct solves (1.2° off) left
         # its far frames 37° and 67° off, through the located ones 1.6° and 2.2°.
         reg_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        composed: dict[int, int] = {}  # frame → the frame its rotation is composed through (no 3-D points to locate)
         for i in range(1, N):
             direct = fits[i].inliers if i in fits else 0
             need = CHAIN_GAIN * direct if direct >= CHAIN_BELOW else 0
@@ -617,6 +616,7 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             if fit is not None and fit.inliers > direct and not (need and _agree(R_out[b, j] @ fit.R, R_out[b, i])):
                 R_out[b, i] = R_out[b, j] @ fit.R  # R_ref_from_i = R_ref_from_j · R_j_from_i
                 solved[b, i], scaled[b, i], inliers[b, i] = True, False, fit.inliers
+                composed[i] = j
         # Frames still without a scaled pose (an orbit's far side) are registered one by one through the frames
         # that have one: each registered frame's cells triangulated against its best partner, then PnP.
         registered = [0] + [i for i in range(1, N) if i in located_ids or i in scale]  # scale: well-seen only
@@ -682,6 +682,14 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
                     c_out[b, i], scaled[b, i] = path, True
                 elif fit.parallax >= MIN_PARALLAX_PX:  # the direction from j is solved, not the distance
                     line[b, i] = c_reg[j], R_reg[j] @ fit.t
+        # A well-seen frame whose rotation is composed through j, and that nothing scaled since, still lies on the
+        # half-line from j that their solve gives, as a weak one does (a held-out orbit's frame of 727 inliers had
+        # only the rays' centre, 1.0 of the scene's size off, and dragged the window's alignment with it).
+        for i, j in composed.items():
+            fit = pair(i, j)
+            if (solved[b, i] and not scaled[b, i] and scaled[b, j] and not np.isfinite(line[b, i]).all()
+                    and fit.parallax >= MIN_PARALLAX_PX and np.allclose(R_out[b, i], R_out[b, j] @ fit.R)):
+                line[b, i] = c_out[b, j], R_out[b, j] @ fit.t
         component[b, solved[b]] = 0
         sides = np.flatnonzero(solved[b]).tolist()  # the reference's side, before any component joins it
         k = 0
@@ -879,6 +887,22 @@ def _gives_line(fit: _PairFit | None, R_ji: np.ndarray) -> bool:
     """Whether a solve puts its frame on a line: it moved (parallax) and its rotation agrees with the frames' own
     ``R_ji`` within :data:`LINES_AGREE_DEG`."""
     return fit is not None and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R_ji, LINES_AGREE_DEG)
+
+
+def _chained_scales(moving: dict[int, _PairFit], anchor: int | None) -> dict[int, float]:
+    """Each moving frame's scale (its solve's unit baseline in the ``anchor``'s units): the median ratio of the
+    reference cells' depths against the scaled frame it shares the most of (at least :data:`MIN_SHARED_DEPTHS`),
+    grown from the anchor in that order. Against the anchor alone, a frame that shares few cells with it stays
+    unscaled or is scaled on a handful (a held-out orbit's 1024² window: a frame of 1532 inliers scaled 5× off)."""
+    if anchor is None:
+        return {}
+    ratios = {(i, k): r for i in moving for k in moving if i != k
+              and len(r := _depth_ratios(moving[k].depths, moving[i].depths)) >= MIN_SHARED_DEPTHS}
+    scale = {anchor: 1.0}
+    while links := [(len(r), i, k) for (i, k), r in ratios.items() if k in scale and i not in scale]:
+        _, i, k = max(links)
+        scale[i] = scale[k] * float(np.median(ratios[i, k]))
+    return scale
 
 
 def _depth_ratios(ref: dict[int, float], depths: dict[int, float]) -> list[float]:

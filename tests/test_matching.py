@@ -261,6 +261,26 @@ def test_a_far_side_the_near_side_cannot_register_joins_it_through_its_pair_solv
     assert max(rot) < 12.0, rot  # measured up to 9.4° (frame 9); 105.5° before either rule
 
 
+def test_a_well_seen_frame_composed_through_another_keeps_the_half_line_their_solve_gives():
+    """A held-out low orbit's set at 1024²: frame 2 (102° round) has no 3-D points to be located by, so its rotation
+    is composed through frame 5 (795 inliers, 0.8° off), and no registration scales it. Its centre was the rays'
+    alone (1.0 of the scene's size off in the evaluation); it now keeps the half-line from frame 5 that their
+    solve gives, and its true centre lies on it within 6° (measured 3.7°)."""
+    from models.data.synthetic import SyntheticScene
+    from vo.normalize import normalize_sequence
+
+    frames = [7, 9, 15, 11, 12, 14, 5, 2]
+    window = SyntheticScene(10004, 1024, 16, "object").window(frames)
+    g = _geometry(window, np.stack(window.images), turns=True, confirm_weak=True)  # as the finer octave solves it
+    T, _ = normalize_sequence(window.T_world_from_cam)
+    assert bool(g.solved.all()) and not bool(g.scaled[0, 7]) and int(g.inliers[0, 7]) >= 80
+    assert _rot_err_deg(g.R_world_from_cam[0, 7].numpy(), T[7, :3, :3]) < 3.0
+    origin, direction = g.centre_line[0, 7].numpy()
+    assert np.isfinite(origin).all() and np.isfinite(direction).all()
+    v = T[7, :3, 3] - origin
+    assert np.degrees(np.arccos(v @ direction / np.linalg.norm(v) / np.linalg.norm(direction))) < 6.0
+
+
 def test_frames_out_of_the_references_sight_keep_their_mutual_rotations():
     """An orbit's reference and three views 134–166° round from it: the reference shares no cell with them, but
     they see each other, so they form a component (seeded by their best pair, grown by PnP) whose mutual
@@ -491,6 +511,33 @@ def test_a_centre_on_one_line_takes_its_distance_from_the_depths_it_shares_with_
     np.testing.assert_allclose(c[3], truth[3], rtol=0, atol=1e-9)
     assert scaled.tolist() == [True] * 4 + [False]
     np.testing.assert_array_equal(c[4], 0.0)
+
+
+def test_a_frame_that_shares_few_depths_with_the_anchor_is_scaled_through_the_frame_it_shares_most_with():
+    """:func:`models.match_geometry._chained_scales` on exact depths of 40 reference cells, each solve's in its own
+    unit baseline: frame 2 shares 3 cells with the anchor (1), too few, and frame 4 shares 6 whose depths are 5×
+    off (chance matches); frame 3 sees all 40. Frame 4 takes its scale through frame 3 (26 cells) and frame 2
+    through frame 4 (23, the median outvoting the 3 off ones), exactly; against the anchor alone, frame 2 had none
+    and frame 4 was scaled 5× off."""
+    from models.match_geometry import _chained_scales, _PairFit
+
+    rng = np.random.default_rng(11)
+    z = rng.uniform(2.0, 6.0, 40)  # the cells' depths in the reference, window units
+    baseline = {1: 0.8, 2: 0.3, 3: 0.5, 4: 1.7}
+    seen = {1: range(0, 20), 2: range(17, 40), 3: range(0, 40), 4: range(14, 40)}
+
+    def fit(i: int) -> _PairFit:
+        depths = {p: z[p] / baseline[i] for p in seen[i]}
+        if i == 4:
+            depths.update({p: 5.0 * depths[p] for p in range(14, 20)})  # what frame 4 shares with the anchor
+        return _PairFit(np.eye(3), np.array([1.0, 0, 0]), depths, {}, 10.0, 100)
+
+    moving = {i: fit(i) for i in baseline}
+    scale = _chained_scales(moving, anchor=1)
+    assert sorted(scale) == [1, 2, 3, 4]
+    for i in baseline:  # a unit baseline of frame i is baseline[i] / baseline[1] of the anchor's
+        assert scale[i] == pytest.approx(baseline[i] / baseline[1], rel=1e-12)
+    assert _chained_scales(moving, anchor=None) == {}
 
 
 def test_a_finer_solve_is_taken_when_it_determines_more_frames_and_loses_no_strong_one():
