@@ -30,11 +30,13 @@ class NetworkWindowEstimator:
     ``render_every``: every k-th window also renders the current (last) frame and a novel view between the
     last two cameras with the render head, for the recording (0: never). ``finer_octaves``: how many octaves
     finer a window with weak frames is solved again (:meth:`CameraRayTokenNet.solve_geometry`; 0: never).
+    ``turns``: a pair the upright descriptors barely match is matched again with one frame turned in its plane.
     """
 
     def __init__(self, model: CameraRayTokenNet, window_size: int | None = None,
                  pose_source: PoseSource = PoseSource.HEAD, mode: PreprocessMode = PreprocessMode.PAD,
-                 device: str | torch.device = "cpu", render_every: int = 0, finer_octaves: int = FINER_OCTAVES):
+                 device: str | torch.device = "cpu", render_every: int = 0, finer_octaves: int = FINER_OCTAVES,
+                 turns: bool = True):
         self.model = model.eval().to(device)
         self.cfg = model.cfg
         self.window_size = int(window_size or self.cfg.max_images)
@@ -49,6 +51,7 @@ class NetworkWindowEstimator:
         if finer_octaves < 0:
             raise ValueError(f"finer_octaves must be ≥ 0, got {finer_octaves}")
         self.finer_octaves = finer_octaves
+        self.turns = bool(turns)
         self.windows = 0
         # Per frame (index, timestamp, pixel sample): the square input, its features and, for a head that starts
         # from the match geometry, the frame at its own aspect and its features.
@@ -103,7 +106,8 @@ class NetworkWindowEstimator:
 
                 geometry = self.model.solve_geometry(native, K_native,
                                                      torch.stack([e["native_features"] for e in entries]), finer,
-                                                     frame_keys=[keys], memo=self._memo, octaves=self.finer_octaves)
+                                                     frame_keys=[keys], memo=self._memo, octaves=self.finer_octaves,
+                                                     turns=self.turns)
         out = self.model(images, K, render_rays=0, features=features, geometry=geometry)
         if self.pose_source is PoseSource.HEAD:
             T = out.T_world_from_cam[0].double()

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--finer-octaves", type=int, choices=[0, 1, 2], default=None,
                     help="network front-end: how many octaves finer (4× the pixels each) a window with weak frames "
                          "is solved again (default: 0 under --refine ba, 2 otherwise)")
+    fe.add_argument("--turns", action=argparse.BooleanOptionalAction, default=None,
+                    help="network front-end: match a pair the upright descriptors barely match again with one frame "
+                         "turned in its plane (default: off under --refine ba, on otherwise)")
     fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
     fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
                     help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
@@ -128,7 +131,7 @@ def frontend_options(args: argparse.Namespace):
                            render=not args.no_record,
                            features=args.features, geometry=args.geometry, max_features=args.max_features,
                            refine=getattr(args, "refine", None), sequence_ba=getattr(args, "sequence_ba", None),
-                           finer_octaves=getattr(args, "finer_octaves", None))
+                           finer_octaves=getattr(args, "finer_octaves", None), turns=getattr(args, "turns", None))
 
 
 def build_estimator(args: argparse.Namespace):

@@ -74,6 +74,8 @@ def test_only_the_network_front_end_refines_by_default():
     assert FrontendOptions("network", finer_octaves=1).octaves == 1
     with pytest.raises(ConfigError, match="finer_octaves must be ≥ 0, got -1"):
         FrontendOptions("network", finer_octaves=-1)
+    assert not FrontendOptions("network").turned and FrontendOptions("network", refine="none").turned
+    assert FrontendOptions("network", turns=True).turned and not FrontendOptions("network", refine="none", turns=False).turned
 
 
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):

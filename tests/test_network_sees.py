@@ -248,6 +248,25 @@ def test_a_window_with_an_unsolved_frame_is_solved_again_finer_as_often_as_asked
         NetworkWindowEstimator(model, finer_octaves=-1)
 
 
+def test_a_frame_rolled_half_a_turn_is_solved_only_with_the_turns(estimator):
+    """``turns``: a walk window's frame 5 turned by 180° in its plane (about the image centre, the principal
+    point) has no upright solve, so without the turns it keeps the rays' pose and is flagged; with them it is
+    matched turned and solved, its pose rolled by 180° about the optical axis from the upright frame's (within 2°).
+    The `vo run` default under the window adjustment is without (:attr:`vo.api.FrontendOptions.default_turns`)."""
+    import dataclasses
+
+    frames = _walk_frames(3)
+    frames[5] = dataclasses.replace(frames[5], image=np.ascontiguousarray(frames[5].image[::-1, ::-1]))
+    upright = NetworkWindowEstimator(estimator.model, finer_octaves=0, turns=False).estimate(frames)
+    assert upright.reliable.tolist() == [True] * 5 + [False] + [True] * 2
+    turned = NetworkWindowEstimator(estimator.model, finer_octaves=0, turns=True).estimate(frames)
+    assert turned.reliable.tolist() == [True] * 8
+    T_true = np.stack([f.T_world_from_cam for f in _walk_frames(3)])
+    R_rel_true = T_true[0, :3, :3].T @ T_true[5, :3, :3] @ np.diag([-1.0, -1.0, 1.0])  # ref ← rolled frame
+    R_rel = turned.T_win_from_cam[0, :3, :3].T @ turned.T_win_from_cam[5, :3, :3]
+    assert geodesic_angle_deg(R_rel, R_rel_true) < 2.0
+
+
 def _evaluation_window_errors(source: str, order: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """One evaluation set of ``source``'s scene through the evaluation's path (octaves, the sparse stage): each
     camera's centre error (of the scene's scale) and relative rotation error (degrees)."""

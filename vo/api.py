@@ -52,7 +52,8 @@ class FrontendOptions:
     of each frame, as the square views it was trained on | ``pad``: the whole frame padded to a square). Classical: ``features`` (``klt`` | ``orb`` |
     ``sift`` | ``xfeat``), ``geometry`` (``poselib`` | ``opencv``), ``max_features``; ``finer_octaves``
     (network: how many octaves finer a window with weak frames is solved again; None:
-    :attr:`default_finer_octaves`). Any: ``refine``
+    :attr:`default_finer_octaves`); ``turns`` (network: a pair the upright descriptors barely match is matched
+    again with one frame turned in its plane; None: :attr:`default_turns`). Any: ``refine``
     (``none`` | ``ba``: local bundle adjustment of each window; None: the front-end's default,
     :attr:`default_refine`); ``sequence_ba`` (one bundle adjustment of the whole trajectory at the end; None:
     :attr:`default_sequence_ba`)."""
@@ -70,6 +71,7 @@ class FrontendOptions:
     refine: str | None = None
     sequence_ba: bool | None = None
     finer_octaves: int | None = None
+    turns: bool | None = None
 
     def __post_init__(self):
         try:
@@ -111,6 +113,20 @@ class FrontendOptions:
     def octaves(self) -> int:
         """``finer_octaves``, or the front-end's default when it is None."""
         return self.default_finer_octaves if self.finer_octaves is None else int(self.finer_octaves)
+
+    @property
+    def default_turns(self) -> bool:
+        """Under the window adjustment the network's weak pairs are not matched again turned in their plane, for
+        the same reason as :attr:`default_finer_octaves`: the adjustment places a weak frame on its tracks, and a
+        sequence's frames seldom roll a turn's 45° against each other within a window. The search cost
+        new_tsukuba, kitti_seq1 and ngp_fox 1.1–1.8× in the network stage for the same ATE to the digit
+        (README). Without the adjustment the turns stay on."""
+        return self.refinement != "ba"
+
+    @property
+    def turned(self) -> bool:
+        """``turns``, or the front-end's default when it is None."""
+        return self.default_turns if self.turns is None else bool(self.turns)
 
     @property
     def default_sequence_ba(self) -> bool:
@@ -165,7 +181,7 @@ def _window_estimator(options: FrontendOptions) -> tuple[WindowEstimator, str]:
         raise ConfigError(f"network_input must be 'crop' or 'pad', got {options.network_input!r}") from None
     est = NetworkWindowEstimator(model, options.window, PoseSource(options.pose_source), mode=mode,
                                  device=options.device, render_every=8 if options.render else 0,
-                                 finer_octaves=options.octaves)
+                                 finer_octaves=options.octaves, turns=options.turned)
     return est, f"{path.stem}-{options.pose_source}"
 
 
