@@ -17,8 +17,8 @@ already computed:
    it, mapped back), and the turn with the most confirmed matches is kept;
 3. a relative pose by PoseLib's LO-RANSAC on the bearings (each frame's own intrinsics);
 4. the scale of each frame's translation from the triangulated depths of the reference cells it shares with the
-   frame of widest baseline (the median ratio), or, through a chain, with the scaled frame it shares the most of,
-   then the sequence normalisation: the farthest centre at 1.
+   frame of best depths (most inliers × parallax; the median ratio), or, through a chain, with the scaled frame
+   it shares the most of, then the sequence normalisation: the farthest centre at 1.
 
 A frame the reference barely sees (under 80 inliers: a far view) is located from the window frame that sees it best:
 PnP on the reference points that frame sees in 3-D, tracked into it (or, with no points, its rotation composed); so
@@ -92,7 +92,7 @@ CHAIN_BELOW = 80
 # as many times as many matches with it (the wider path), where the two disagree: on ngp_fox the true pose
 # explains as many matches as direct solves of 81–95 inliers that are 15–25° off.
 CHAIN_GAIN = 1.5
-# Frames whose parallax is at least this share of the widest baseline's give the reference points' depths.
+# Frames whose parallax is at least this share of the scale anchor's (_scale_anchor) give the reference points' depths.
 WIDE_BASELINE = 0.5
 # Least ray angle of a point triangulated between two registered frames (the far-side registration).
 MIN_TRIANGULATION_DEG = 1.0
@@ -555,11 +555,11 @@ def match_geometry(descriptors: torch.Tensor, images: torch.Tensor, K: torch.Ten
             return bool(np.isfinite(R).all()) and _agree(fit.R, R)
 
         fits = {i: fit for i in range(1, N) if (fit := pair(i, 0)) is not None}
-        # Scales: each moving frame's depths of the reference cells against those of the widest baseline, directly
+        # Scales: each moving frame's depths of the reference cells against those of the scale anchor, directly
         # or through the frames that share the most of them (_chained_scales).
         # Weak direct fits (a far view, few inliers) are no anchor: they are located through a better-seen frame.
         moving = {i: ft for i, ft in fits.items() if ft.parallax >= MIN_PARALLAX_PX and ft.inliers >= CHAIN_BELOW}
-        anchor = max(moving, key=lambda i: moving[i].parallax) if moving else None
+        anchor = _scale_anchor(moving)
         scale = _chained_scales(moving, anchor)
         for i, ft in fits.items():
             R_out[b, i], solved[b, i], inliers[b, i] = ft.R, True, ft.inliers
@@ -887,6 +887,14 @@ def _gives_line(fit: _PairFit | None, R_ji: np.ndarray) -> bool:
     """Whether a solve puts its frame on a line: it moved (parallax) and its rotation agrees with the frames' own
     ``R_ji`` within :data:`LINES_AGREE_DEG`."""
     return fit is not None and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, R_ji, LINES_AGREE_DEG)
+
+
+def _scale_anchor(moving: dict[int, _PairFit]) -> int | None:
+    """The frame whose depths set the window's scale: the most inliers × parallax (as many depths as inliers, each
+    as precise as its baseline is wide). The widest baseline alone was often a far view of few inliers: a held-out
+    orbit's 1024² window took one of 89 inliers (523 px) over frames of 1128 and 1028 (210 and 254 px), and its
+    centres came out 0.15–0.58 of the scene's size off, all rotations right; with this anchor, 0.00–0.04."""
+    return max(moving, key=lambda i: moving[i].parallax * moving[i].inliers) if moving else None
 
 
 def _chained_scales(moving: dict[int, _PairFit], anchor: int | None) -> dict[int, float]:
@@ -1220,7 +1228,7 @@ def _sparse_centres(geometry: MatchGeometry, b: int, direct: dict[int, _PairFit]
     (frame → :class:`_PairFit`, depths keyed by the reference's keypoints), in the window's units: each frame's
     depths of the reference keypoints against those of a scaled frame's own sparse solve (``link(k, 0)``; the
     median ratio over at least :data:`MIN_SHARED_DEPTHS`), or, where no frame but the reference is scaled, against
-    those of the joined frame of widest baseline; then the window normalised again (the farthest centre at 1). A
+    those of the joined frame of best depths (:func:`_scale_anchor`); then the window normalised again (the farthest centre at 1). A
     joined frame without parallax stays at the reference."""
     scaled = geometry.scaled[b].numpy().copy()
     centres = geometry.centres[b].numpy().copy()
@@ -1234,9 +1242,8 @@ def _sparse_centres(geometry: MatchGeometry, b: int, direct: dict[int, _PairFit]
         if scaled[k] and k not in direct and unit > 0 and (fit := link(k, 0)) is not None \
                 and fit.parallax >= MIN_PARALLAX_PX and _agree(fit.R, geometry.R_world_from_cam[b, k].numpy()):
             refs.append((fit.depths, unit))
-    if not refs and moving:  # the window's scale is free: the widest joined baseline sets it
-        anchor = max(moving, key=lambda i: moving[i].parallax)
-        refs = [(moving[anchor].depths, 1.0)]
+    if not refs and moving:  # the window's scale is free: the joined frame of best depths sets it
+        refs = [(moving[_scale_anchor(moving)].depths, 1.0)]
     for i, fit in moving.items():
         best = None
         for depths, unit in refs:
