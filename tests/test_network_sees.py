@@ -285,6 +285,18 @@ def _evaluation_window_errors(source: str, order: list[int]) -> tuple[np.ndarray
     return centres, relative_rotation_errors_deg(T[0, :, :3, :3], T_gt[0, :, :3, :3])
 
 
+def test_an_orbits_scales_come_from_its_best_seen_frame_not_its_widest_baseline():
+    """A held-out low orbit's evaluation set (seed 10004, frames (7, 9, 15, 11, 12, 14, 5, 2)) through the
+    evaluation's path: every rotation is solved, but the widest baseline is a far view of 89 inliers (523 px)
+    beside frames of 1128 and 1028 (210 and 254 px). Scaled on its depths, the centres were 0.15–0.58 of the
+    scene's scale off and none within 0.1; scaled on the frame of most inliers × parallax
+    (:func:`models.match_geometry._scale_anchor`), every centre is within 0.1 (measured 0.010–0.061), every
+    rotation within 15° (measured up to 2.6°)."""
+    centres, rotations = _evaluation_window_errors("synthetic:10004", [7, 9, 15, 11, 12, 14, 5, 2])
+    assert rotations.max() < 15.0, rotations
+    assert centres.max() < 0.1, centres
+
+
 def test_an_orbits_far_side_is_placed_back_along_its_axes_from_the_point_the_near_side_looks_at():
     """A synthetic orbit's evaluation set (seed 10000, frames (10, 8, 12, 11, 0, 7, 5, 1)) through the evaluation's
     path: the cells solve every rotation (within 3°), but two far-side frames (175° and 166° from the reference)

@@ -118,9 +118,9 @@ class FrontendOptions:
     def default_turns(self) -> bool:
         """Under the window adjustment the network's weak pairs are not matched again turned in their plane, for
         the same reason as :attr:`default_finer_octaves`: the adjustment places a weak frame on its tracks, and a
-        sequence's frames seldom roll a turn's 45° against each other within a window. The search cost
-        new_tsukuba, kitti_seq1 and ngp_fox 1.1–1.8× in the network stage for the same ATE to the digit
-        (README). Without the adjustment the turns stay on."""
+        sequence's frames seldom roll a turn's 45° against each other within a window. The search cost the
+        network stage 1.1× (new_tsukuba) to 2.2× (a synthetic orbit) for the same ATE to the digit on all eight
+        development sequences (README). Without the adjustment the turns stay on."""
         return self.refinement != "ba"
 
     @property
