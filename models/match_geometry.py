@@ -893,7 +893,7 @@ def _scale_anchor(moving: dict[int, _PairFit]) -> int | None:
     """The frame whose depths set the window's scale: the most inliers × parallax (as many depths as inliers, each
     as precise as its baseline is wide). The widest baseline alone was often a far view of few inliers: a held-out
     orbit's 1024² window took one of 89 inliers (523 px) over frames of 1128 and 1028 (210 and 254 px), and its
-    centres came out 0.15–0.58 of the scene's size off, all rotations right; with this anchor, 0.00–0.04."""
+    centres came out 0.15–0.58 of the scene's size off, all rotations right; with this anchor, 0.010–0.061."""
     return max(moving, key=lambda i: moving[i].parallax * moving[i].inliers) if moving else None
 
 
