@@ -210,13 +210,16 @@ def test_bundle_adjustment_repairs_perturbed_window_poses(walk, tmp_path):
 
     write_tum_layout(walk, tmp_path / "seq")
     noisy = run_sequence(open_sequence(tmp_path / "seq"), _PerturbedGroundTruth(0), tmp_path / "a")
-    ba = run_sequence(open_sequence(tmp_path / "seq"), BundleAdjustedEstimator(_PerturbedGroundTruth(0)),
-                      tmp_path / "b")
+    adjuster = BundleAdjustedEstimator(_PerturbedGroundTruth(0))
+    ba = run_sequence(open_sequence(tmp_path / "seq"), adjuster, tmp_path / "b")
     before, after = noisy.comparison.ate.percent_of_path, ba.comparison.ate.percent_of_path
     assert after < 0.3 * before, (before, after)
     r = ba.summary["refine"]
     assert r["windows"] == ba.summary["windows"]
-    assert r["median_reproj_after_px"] < 0.5 and r["median_reproj_after_px"] < 0.5 * r["median_reproj_before_px"]
+    # "before" is the adjustment's start, where the frames the held frames' tracks contradict already stand at
+    # their PnP poses (the estimator's 0.7° is about 4 px here; 0.15 → 0.12 px measured).
+    assert r["median_reproj_after_px"] < 0.5 and r["median_reproj_after_px"] < r["median_reproj_before_px"]
+    assert sum(w["placed_frames"] for w in adjuster.windows) > 0
 
 
 def test_the_context_pass_holds_the_scale_over_a_longer_baseline(walk, tmp_path):
@@ -230,7 +233,8 @@ def test_the_context_pass_holds_the_scale_over_a_longer_baseline(walk, tmp_path)
     write_tum_layout(walk, tmp_path / "seq")
     runs = {}
     for n in (0, 8):
-        ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0), BundleConfig(context_frames=n))
+        # Without the PnP start, which repairs most of what the context does here (with it: 0.34 → 0.26 %).
+        ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0), BundleConfig(context_frames=n, pnp_start=False))
         runs[n] = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / str(n))
         contexts = [w.get("context_frames", 0) for w in ba.windows]
         assert contexts[:2] == [0, 4 * (n > 0)] and set(contexts[2:]) == {n}  # window 2 has 4 frames before it
@@ -445,3 +449,82 @@ def test_window_on_a_single_wall_is_posed_right():
         assert geodesic_angle_deg(out.T_win_from_cam[k, :3, :3], T_world_from_cam[k][:3, :3]) < 0.3
     r = ate(out.T_win_from_cam, np.stack(T_world_from_cam), Alignment.SIM3)
     assert r.rmse / r.path_length < 0.02
+
+
+def test_frames_the_known_frames_tracks_contradict_are_placed_by_pnp_and_the_others_kept(walk):
+    """Odd frames 1.5° off (about 9 px) between even frames at their true poses are placed by PnP on the tracks
+    the even frames triangulate, to within 0.03° and 5 % of a step (0.023° and 4.2 % measured); an odd frame that
+    already fits is kept as it was."""
+    from vo.frontend.bundle import BundleConfig, place_by_pnp
+
+    tracker = KLTTracker(TrackerConfig())
+    for i, image in enumerate(walk.images[:30]):
+        tracker.process(i, image)
+    T_true = walk.T_world_from_cam[:30]
+    T = T_true.copy()
+    known = np.arange(30) % 2 == 0
+    for k in np.flatnonzero(~known):
+        T[k, :3, :3] = T[k, :3, :3] @ so3_exp(np.radians([0.0, 1.5, 0.0]))
+    T[15] = T_true[15]
+    placed = place_by_pnp(walk.K, (320, 240), tracker.tracks, list(range(30)), T, known, BundleConfig(), near=2,
+                          keep_within_px=3.0)
+    assert np.array_equal(np.flatnonzero(placed), [k for k in range(1, 30, 2) if k != 15])
+    np.testing.assert_array_equal(T[15], T_true[15])
+    np.testing.assert_array_equal(T[known], T_true[known])
+    step = np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1).mean()
+    for k in np.flatnonzero(placed):
+        assert geodesic_angle_deg(T[k, :3, :3], T_true[k, :3, :3]) < 0.03
+        assert np.linalg.norm(T[k, :3, 3] - T_true[k, :3, 3]) < 0.05 * step
+
+
+def test_frames_between_keyframes_enter_the_sequence_adjustment_placed_by_pnp(walk, tmp_path):
+    """A keyframe every third frame: the frames between start the sequence adjustment from PnP on the keyframes'
+    tracks, not from the poses interpolated between keyframes, whose landmarks fail the initial gate (measured:
+    0.40 % of the path on 18 286 observations; interpolated, 2.65 % on 4 639)."""
+    from vo.frontend.bundle import BundleAdjustedEstimator, BundleConfig, SequenceAdjuster
+    from vo.odometry import KeyframePolicy, OdometryConfig
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    write_tum_layout(walk, tmp_path / "seq")
+    every_third = OdometryConfig(keyframes=KeyframePolicy.PARALLAX, min_parallax_px=float("inf"), max_frame_gap=3)
+    runs = {}
+    for pnp in (True, False):
+        cfg = BundleConfig(pnp_start=pnp)
+        ba = BundleAdjustedEstimator(_PerturbedGroundTruth(0), cfg)
+        adjuster = SequenceAdjuster(ba, cfg)
+        run = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / str(pnp), every_third, sequence_ba=adjuster)
+        assert run.summary["keyframes"] == 21
+        runs[pnp] = (run.comparison.ate.percent_of_path, adjuster.stats)
+    (placed, s_placed), (interpolated, s_interpolated) = runs[True], runs[False]
+    assert s_placed["registered"] >= 10 and "registered" not in s_interpolated
+    assert s_placed["observations"] > 3 * s_interpolated["observations"]
+    assert placed < 0.6 and interpolated > 4 * placed, (placed, interpolated)
+
+
+def test_a_window_pose_the_held_frames_contradict_starts_from_pnp(walk, tmp_path):
+    """Exact windows but one that bends (its last four frames turned 2°): only that window's four frames start its
+    adjustment from PnP on the held frames' tracks, and every step of the run ends within 0.1° of the truth."""
+    from vo.frontend.bundle import BundleAdjustedEstimator
+    from vo.odometry import GroundTruthEstimator, WindowEstimate
+    from vo.readers import open_sequence
+    from vo.runner import run_sequence
+    from vo.synth import write_tum_layout
+
+    class Bent(GroundTruthEstimator):
+        def estimate(self, frames):
+            T = super().estimate(frames).T_win_from_cam.copy()
+            if frames[0].index == 12:
+                T[4:, :3, :3] = T[4:, :3, :3] @ so3_exp(np.radians([0.0, 2.0, 0.0]))
+            return WindowEstimate([f.index for f in frames], T)
+
+    write_tum_layout(walk, tmp_path / "seq")
+    ba = BundleAdjustedEstimator(Bent(8))
+    run = run_sequence(open_sequence(tmp_path / "seq"), ba, tmp_path / "run")
+    placed = [w.get("placed_frames", 0.0) for w in ba.windows]
+    assert placed[3] == 4 and sum(placed) == 4, placed  # the window at frame 12 (stride 4)
+    T, T_true = run.trajectory.T_world_from_cam, walk.T_world_from_cam
+    steps = [geodesic_angle_deg(T[a, :3, :3].T @ T[a + 1, :3, :3], T_true[a, :3, :3].T @ T_true[a + 1, :3, :3])
+             for a in range(len(T) - 1)]
+    assert max(steps) < 0.1, max(steps)

@@ -248,7 +248,8 @@ def run_sequence(
                 mcap.write(float(traj.timestamps[k]), traj.T_world_from_cam[k])
         hooks.output_s += time.perf_counter() - t0
         if sequence_ba is not None:
-            traj = replace(traj, T_world_from_cam=sequence_ba.adjust(traj.frame_indices, traj.T_world_from_cam))
+            traj = replace(traj, T_world_from_cam=sequence_ba.adjust(traj.frame_indices, traj.T_world_from_cam,
+                                                                     traj.keyframe_indices))
     except InputError as e:
         # Poses of a run where every window was held are no estimate at all: not kept.
         _keep_partial(writer, keep=odo.window_quality["held"] < odo.windows or not odo.windows)

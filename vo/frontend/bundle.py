@@ -20,6 +20,13 @@ left the adjustment's own floor at 0.49 % of new_tsukuba's path from ground-trut
 the first pass because the longer tracks gate a rough estimator's poses badly (the network's poses straight
 into the second pass: new_tsukuba 0.46 → 0.81 %, through the first pass: 0.32 %).
 
+PnP start: a window frame whose estimator pose the held frames' tracks contradict (median reprojection over
+``max_init_error_px``) starts the adjustment from PnP on those tracks (:func:`place_by_pnp`); so does a frame
+between keyframes in the sequence adjustment, which would otherwise start at the pose interpolated between
+them. Landmarks are gated on the initial poses, so a frame that starts pixels off keeps only the few tracks
+that fit it and stays near its wrong pose (a walk with a keyframe every second frame: one window's 2° bend
+carried through the rest, 3.1 % of the path; with the PnP start 0.19 %).
+
 Windows the estimator could not determine (``quality`` not OK) pass through untouched.
 
 :class:`SequenceAdjuster` is the same adjustment once over the whole run at its end (``--sequence-ba``): every
@@ -37,6 +44,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from vo.frames import Frame
+from vo.frontend.geometry import absolute_pose
 from vo.frontend.schur import Gauge, Problem, camera_points, solve
 from vo.frontend.tracks import KLTTracker, TrackerConfig, Tracks
 from vo.geometry import Sim3, orthonormalised_pose, se3_inverse, umeyama_alignment
@@ -59,6 +67,7 @@ class BundleConfig:
     outlier_px: float = 2.0  # observations further off after the first pass are dropped for the second
     context_frames: int = 8  # refined frames before a window held as constants in its second pass (0: none)
     solver: str = "dense"  # "dense" (Schur-complement LM) or "gtsam"; the sequence adjustment's is GTSAM's (schur.py)
+    pnp_start: bool = True  # a pose the held frames' tracks contradict starts from PnP on them (place_by_pnp)
 
 
 def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]]):
@@ -286,13 +295,19 @@ class BundleAdjustedEstimator:
         all_ids = context + ids  # graph index k: the context first, then the window
         T_init = np.concatenate([np.array([self._T_ref_from_cam[i] for i in context]).reshape(-1, 4, 4), T_win_init])
         fixed = list(range(n_ctx)) + [n_ctx + k for k in fixed]
+        held = np.isin(np.arange(len(all_ids)), fixed)
+        size = (int(frames[0].image.shape[1]), int(frames[0].image.shape[0]))
+        # The estimator's poses that the held frames' tracks contradict start from PnP on those tracks instead.
+        placed = place_by_pnp(K, size, self.tracks, all_ids, T_init, held, c, keep_within_px=c.max_init_error_px) \
+            if c.pnp_start and held.sum() >= 2 else np.zeros(len(all_ids), bool)
         # Landmarks: tracks with ≥ min_views observations, at least one in the window.
         tracks = [(v, p) for v, p in tracks_of(self.tracks, all_ids) if len(v) >= c.min_views and v[-1] >= n_ctx]
         # The longest in the window first: with the context, the longest overall would be the context's own, which
         # hold the window less and pass on the context's errors (a walk: 0.33 → 0.63 %; window first: 0.28 %).
         tracks.sort(key=lambda vp: (-int((vp[0] >= n_ctx).sum()), -len(vp[0])))
         tracks = tracks[: c.max_landmarks]
-        stats = {"fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx)}
+        stats = {"fixed_frames": float(len(fixed) - n_ctx), "context_frames": float(n_ctx),
+                 "placed_frames": float(placed.sum())}
         if len(fixed) >= 2:
             gauge = Gauge(fixed=tuple(fixed))
         else:  # a new chain: its first pose fixed, the last softly held (sets the scale)
@@ -348,12 +363,14 @@ class SequenceAdjuster:
         self.tracks = shared if shared is not None else self.tracker.tracks
         self._last_index: int | None = None
         self.K: np.ndarray | None = None
+        self.size: tuple[int, int] = (0, 0)  # (width, height) px
         self.stats: dict[str, float] = {}
 
     def observe(self, frame: Frame) -> None:
         """Every frame of the run, in order (the intrinsics are the first frame's: one camera per run)."""
         if self.K is None:
             self.K = np.asarray(frame.intrinsics.K, np.float64)
+            self.size = (int(frame.image.shape[1]), int(frame.image.shape[0]))
         if self.tracker is not None and (self._last_index is None or frame.index > self._last_index):
             self.tracker.process(frame.index, frame.image)
             self._last_index = frame.index
@@ -364,11 +381,15 @@ class SequenceAdjuster:
         starts = [0] + list(range(step, max(n - self.overlap, step), step)) if n > self.max_frames else [0]
         return [(a, min(a + self.max_frames, n)) for a in starts]
 
-    def adjust(self, frame_indices: np.ndarray, T_world_from_cam: np.ndarray) -> np.ndarray:
+    def adjust(self, frame_indices: np.ndarray, T_world_from_cam: np.ndarray,
+               keyframes: np.ndarray | None = None) -> np.ndarray:
         """The trajectory ``(M, 4, 4)`` of ``frame_indices`` adjusted over their tracks, in its own frame: the
         first pose fixed, the distance to the farthest frame of the first piece kept (the scale). Frames without
         tracks, too few landmarks or an indeterminate system give the trajectory (or that piece) back unchanged
-        (``stats["adjusted"]``: the pieces adjusted)."""
+        (``stats["adjusted"]``: the pieces adjusted). ``keyframes``: the frame indices the pose graph posed; the
+        others (interpolated) are first placed by PnP on the keyframes' tracks where those contradict them
+        (:func:`place_by_pnp`;
+        ``stats["registered"]``: how many were)."""
         t0 = time.perf_counter()
         ids = [int(i) for i in frame_indices]
         T = np.array(T_world_from_cam, np.float64)
@@ -378,6 +399,10 @@ class SequenceAdjuster:
             log.warning("sequence bundle adjustment skipped: %s", f"no tracks for frame {missing[0]}" if missing
                         else "fewer than 3 frames" if len(ids) < 3 else "no frame observed")
             return T
+        if keyframes is not None and self.cfg.pnp_start:
+            posed = np.isin(np.asarray(ids), np.asarray(keyframes))
+            self.stats["registered"] = float(place_by_pnp(self.K, self.size, self.tracks, ids, T, posed, self.cfg,
+                                                          near=2, keep_within_px=self.cfg.max_init_error_px).sum())
         # GTSAM's sparse elimination: the dense solver's coupling grows as frames × landmarks, and it holds no scale.
         cfg = replace(self.cfg, max_iterations=self.max_iterations, solver="gtsam")
         totals = dict.fromkeys(("landmarks", "observations", "outliers", "tracks", "iterations"), 0.0)
@@ -436,6 +461,75 @@ def _follow(T_old: np.ndarray, T_new: np.ndarray) -> Sim3:
     R, s = _rotation_and_scale(T_old, T_new, -1)
     s = s if s > 0 else 1.0
     return Sim3(s, R, T_new[-1, :3, 3] - s * R @ T_old[-1, :3, 3])
+
+
+def place_by_pnp(K: np.ndarray, size: tuple[int, int], tracks: Tracks, ids: list[int], T: np.ndarray,
+                 known: np.ndarray, cfg: BundleConfig, near: int | None = None,
+                 keep_within_px: float | None = None) -> np.ndarray:
+    """The frames of ``ids`` that are not ``known`` (M,) bool placed by PnP on the known frames' tracks; their
+    poses ``T`` (M, 4, 4) ``T_ref_from_cam`` are updated in place. The tracks are those that ``near`` known frames
+    on either side of a frame (None: all of them) triangulate from their poses within ``cfg.max_init_error_px``;
+    a frame takes the PnP pose (PoseLib, ``cfg.outlier_px``) when it has at least ``cfg.min_frame_landmarks``
+    inliers, unless its own pose reprojects them within ``keep_within_px`` (median; None: no pose is kept).
+    Returns the mask of the frames placed.
+
+    Why: the adjustment triangulates its landmarks from the initial poses and keeps those within the gate, so a
+    frame that starts pixels off keeps only the few tracks that fit its wrong pose, and stays near it. A frame
+    between keyframes starts at the pose interpolated between them (a keyframe every second frame on a walk:
+    0.062 % of the path from the pose graph, 0.974 % after the sequence adjustment); a window frame at the
+    network's, 2° off on a walk's bend where the frames before it are right."""
+    placed = np.zeros(len(ids), bool)
+    kf = np.flatnonzero(known)
+    if len(kf) < 2:
+        return placed
+    points: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}  # known frames → (track ids, X_ref)
+    for k in np.flatnonzero(~known):
+        j = int(np.searchsorted(kf, k))
+        around = tuple(kf.tolist() if near is None else kf[max(j - near, 0):j + near].tolist())
+        if around not in points:
+            points[around] = _triangulated_ids(K, tracks, [ids[n] for n in around], T[list(around)], cfg)
+        point_ids, X = points[around]
+        tid, px = tracks.observations(ids[k])
+        _, kp, kt = np.intersect1d(point_ids, tid, assume_unique=True, return_indices=True)
+        if len(kp) < cfg.min_frame_landmarks or (
+                keep_within_px is not None and _median_reprojection(K, T[k], X[kp], px[kt]) <= keep_within_px):
+            continue
+        fit = absolute_pose(px[kt], X[kp], K, size, threshold_px=cfg.outlier_px)
+        if fit is not None and int(fit.inliers.sum()) >= cfg.min_frame_landmarks:
+            T[k] = se3_inverse(fit.T_b_from_a)
+            placed[k] = True
+    return placed
+
+
+def _median_reprojection(K: np.ndarray, T_ref_from_cam: np.ndarray, X: np.ndarray, px: np.ndarray) -> float:
+    """Median reprojection error (px) of points ``X`` (L, 3) seen at ``px`` (L, 2); inf behind the camera."""
+    T = se3_inverse(T_ref_from_cam)
+    x = (X @ T[:3, :3].T + T[:3, 3]) @ np.asarray(K).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.where(x[:, 2] > 0, np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1), np.inf)
+    return float(np.median(err))
+
+
+def _triangulated_ids(K: np.ndarray, tracks: Tracks, frames: list[int], T_ref_from_cam: np.ndarray,
+                      cfg: BundleConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The tracks seen in at least two of ``frames`` triangulated from their poses ``(V, 4, 4)``: ``(track ids
+    (L,), points (L, 3) in the poses' frame)``, those reprojecting within ``cfg.max_init_error_px``."""
+    obs = [tracks.observations(i) for i in frames]
+    tid = np.concatenate([t for t, _ in obs])
+    uniq, counts = np.unique(tid, return_counts=True)
+    keep = uniq[counts >= 2]
+    if not len(keep):
+        return keep, np.zeros((0, 3))
+    per_track: list[tuple[list[int], list[np.ndarray]]] = [([], []) for _ in keep]
+    for v, (t, p) in enumerate(obs):
+        _, kk, kt = np.intersect1d(keep, t, assume_unique=True, return_indices=True)
+        for a, b in zip(kk, kt, strict=True):
+            per_track[a][0].append(v)
+            per_track[a][1].append(p[b])
+    X, worst = triangulate_tracks(K, np.stack([se3_inverse(T_) for T_ in T_ref_from_cam]),
+                                  [(np.array(v), np.array(p)) for v, p in per_track])
+    good = worst < cfg.max_init_error_px
+    return keep[good], X[good]
 
 
 def _covering(tracks: list[tuple[np.ndarray, np.ndarray]], worst: np.ndarray, good: np.ndarray, n_views: int,
