@@ -24,8 +24,9 @@ PnP start: a window frame whose estimator pose the held frames' tracks contradic
 ``max_init_error_px``) starts the adjustment from PnP on those tracks (:func:`place_by_pnp`); so does a frame
 between keyframes in the sequence adjustment, which would otherwise start at the pose interpolated between
 them. Landmarks are gated on the initial poses, so a frame that starts pixels off keeps only the few tracks
-that fit it and stays near its wrong pose (a walk with a keyframe every second frame: one window's 2° bend
-carried through the rest, 3.1 % of the path; with the PnP start 0.19 %).
+that fit it and stays near its wrong pose: on a walk with a keyframe every second frame, one window's 2° bend
+was carried through the windows after it (3.10 % of the path; with the PnP start 0.62 %, and 2.88 → 0.19 %
+after the sequence adjustment).
 
 Windows the estimator could not determine (``quality`` not OK) pass through untouched.
 
