@@ -50,8 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
     fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
                     help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
-                         "survival of its own tracks — all frames otherwise)")
+                         "survival of its own tracks —, parallax for the network under both adjustments, all "
+                         "frames otherwise)")
     fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
+    fe.add_argument("--max-frame-gap", type=int, default=None,
+                    help="a keyframe at least every this many frames (default: 2 for the network, 10 otherwise)")
     fe.add_argument("--device", default="cpu", help="torch device for the network")
     be = p.add_argument_group("back-end")
     be.add_argument("--sigma-mode", choices=["config", "agreement"], default="config",
@@ -95,6 +98,7 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(f"--end must be greater than --start ({args.start}), got {args.end}")
     check_int(args, "--window", lo=2)
     check_int(args, "--window-stride", lo=1)
+    check_int(args, "--max-frame-gap", lo=1)
     if args.window is not None and args.window_stride is not None and args.window > 2 \
             and args.window_stride > args.window - 2:
         raise ConfigError(f"--window-stride {args.window_stride} leaves fewer than 2 frames shared by "
@@ -154,7 +158,7 @@ def main(args: argparse.Namespace) -> int:
     from vo.api import run_vo
     from vo.graph.posegraph import GraphConfig
     from vo.metrics import Alignment
-    from vo.odometry import KeyframePolicy, OdometryConfig, SigmaMode
+    from vo.odometry import KeyframePolicy, SigmaMode
     from vo.readers import open_sequence
 
     check_arguments(args)
@@ -162,9 +166,12 @@ def main(args: argparse.Namespace) -> int:
                            start=args.start, end=args.end, stride=args.stride, undistort=not args.no_undistort,
                            split=args.split, fov_deg=args.fov)
     frontend = frontend_options(args)
-    config = OdometryConfig(
+    keyframes = {"keyframes": KeyframePolicy(args.keyframes)} if args.keyframes else {}
+    if args.max_frame_gap is not None:
+        keyframes["max_frame_gap"] = args.max_frame_gap
+    config = frontend.odometry(
+        **keyframes,
         window_stride=args.window_stride,
-        keyframes=KeyframePolicy(args.keyframes) if args.keyframes else frontend.default_keyframes,
         min_parallax_px=args.min_parallax,
         sigma_mode=SigmaMode(args.sigma_mode),
         rotation_sigma_deg=args.rotation_sigma_deg,

@@ -78,6 +78,21 @@ def test_only_the_network_front_end_refines_by_default():
     assert FrontendOptions("network", turns=True).turned and not FrontendOptions("network", refine="none", turns=False).turned
 
 
+def test_the_network_skips_still_frames_only_under_both_adjustments():
+    """The network's default keyframes skip a frame that barely moved, one in a row at most, only where the
+    sequence adjustment will place it; the classical front-end keeps its own tracks' choice."""
+    from vo.odometry import KeyframePolicy
+
+    network = FrontendOptions("network").odometry()
+    assert network.keyframes is KeyframePolicy.PARALLAX and network.max_frame_gap == 2
+    assert network.min_parallax_px == 12.0
+    for unadjusted in (FrontendOptions("network", sequence_ba=False), FrontendOptions("network", refine="none")):
+        assert unadjusted.odometry().keyframes is KeyframePolicy.ALL
+    opencv = FrontendOptions("opencv").odometry(window_stride=3)
+    assert opencv.keyframes is KeyframePolicy.TRACKS and opencv.max_frame_gap == 10 and opencv.window_stride == 3
+    assert FrontendOptions("network").odometry(max_frame_gap=5).max_frame_gap == 5
+
+
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):
     """``vo run`` and ``run_vo`` with the same options write the same trajectory, byte for byte."""
     assert vo_main(["run", str(sequence), "--frontend", "oracle", "--out", str(tmp_path / "cli"), "--no-record",
