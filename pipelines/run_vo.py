@@ -50,11 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fe.add_argument("--max-features", type=int, default=2000, help="descriptor features per frame (orb/sift/xfeat)")
     fe.add_argument("--keyframes", choices=["all", "parallax", "tracks"], default=None,
                     help="keyframe selection (default: tracks for --frontend opencv — parallax and track "
-                         "survival of its own tracks —, parallax for the network under both adjustments, all "
-                         "frames otherwise)")
+                         "survival of its own tracks — all frames otherwise)")
     fe.add_argument("--min-parallax", type=float, default=12.0, help="parallax (px at 320 px width) for a keyframe")
     fe.add_argument("--max-frame-gap", type=int, default=None,
-                    help="a keyframe at least every this many frames (default: 2 for the network, 10 otherwise)")
+                    help="with --keyframes parallax: a keyframe at least every this many frames (default 10; 2 "
+                         "skips a still frame, one in a row at most)")
     fe.add_argument("--device", default="cpu", help="torch device for the network")
     be = p.add_argument_group("back-end")
     be.add_argument("--sigma-mode", choices=["config", "agreement"], default="config",

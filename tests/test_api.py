@@ -78,19 +78,17 @@ def test_only_the_network_front_end_refines_by_default():
     assert FrontendOptions("network", turns=True).turned and not FrontendOptions("network", refine="none", turns=False).turned
 
 
-def test_the_network_skips_still_frames_only_under_both_adjustments():
-    """The network's default keyframes skip a frame that barely moved, one in a row at most, only where the
-    sequence adjustment will place it; the classical front-end keeps its own tracks' choice."""
+def test_the_front_ends_keyframe_defaults_under_the_settings_given():
+    """Every frame is a network keyframe by default (skipping still frames missed fast forward motion); the
+    classical front-end keeps its own tracks' choice; settings given win."""
     from vo.odometry import KeyframePolicy
 
     network = FrontendOptions("network").odometry()
-    assert network.keyframes is KeyframePolicy.PARALLAX and network.max_frame_gap == 2
-    assert network.min_parallax_px == 12.0
-    for unadjusted in (FrontendOptions("network", sequence_ba=False), FrontendOptions("network", refine="none")):
-        assert unadjusted.odometry().keyframes is KeyframePolicy.ALL
+    assert network.keyframes is KeyframePolicy.ALL and network.max_frame_gap == 10
     opencv = FrontendOptions("opencv").odometry(window_stride=3)
-    assert opencv.keyframes is KeyframePolicy.TRACKS and opencv.max_frame_gap == 10 and opencv.window_stride == 3
-    assert FrontendOptions("network").odometry(max_frame_gap=5).max_frame_gap == 5
+    assert opencv.keyframes is KeyframePolicy.TRACKS and opencv.window_stride == 3
+    skipping = FrontendOptions("network").odometry(keyframes=KeyframePolicy.PARALLAX, max_frame_gap=2)
+    assert skipping.keyframes is KeyframePolicy.PARALLAX and skipping.max_frame_gap == 2
 
 
 def test_cli_is_a_caller_of_the_api(sequence, tmp_path):

@@ -84,28 +84,16 @@ class FrontendOptions:
 
     @property
     def default_keyframes(self) -> KeyframePolicy:
-        """The classical front-end picks keyframes by its own tracks. The network, under both adjustments, skips
-        a frame that moved less than the parallax threshold since the last keyframe, at most one in a row
-        (:attr:`default_max_frame_gap`): the sequence adjustment places a skipped frame by PnP on the keyframes'
-        tracks, and every stage before it runs on half the frames (new_tsukuba 2.0× the frames per second,
-        0.142 → 0.110 % of the path; the eight development sequences within 0.07 % of every frame's ATE; two in
-        a row broke a walk, 0.028 → 2.49 %). The others take every frame."""
-        if self.kind is Frontend.OPENCV:
-            return KeyframePolicy.TRACKS
-        if self.kind is Frontend.NETWORK and self.refinement == "ba" and self.sequence_adjustment:
-            return KeyframePolicy.PARALLAX
-        return KeyframePolicy.ALL
-
-    @property
-    def default_max_frame_gap(self) -> int:
-        """Frames from one keyframe to the next at most: 2 for the network's :attr:`default_keyframes`, else
-        :class:`~vo.odometry.OdometryConfig`'s."""
-        return 2 if self.kind is Frontend.NETWORK else OdometryConfig.max_frame_gap
+        """The classical front-end picks keyframes by its own tracks; the others take every frame. Skipping a still
+        frame (``keyframes=PARALLAX, max_frame_gap=2``: the sequence adjustment places it by PnP) runs the
+        network 2.0× the frames per second on new_tsukuba for the same ATE, but the median flow misses fast
+        forward motion: kitti_seq1 at every third frame went 0.121 → 23.1 % of the path (README)."""
+        return KeyframePolicy.TRACKS if self.kind is Frontend.OPENCV else KeyframePolicy.ALL
 
     def odometry(self, **settings) -> OdometryConfig:
-        """:class:`~vo.odometry.OdometryConfig` with this front-end's keyframe defaults under ``settings``."""
-        return OdometryConfig(**{"keyframes": self.default_keyframes, "max_frame_gap": self.default_max_frame_gap,
-                                 **settings})
+        """:class:`~vo.odometry.OdometryConfig` with this front-end's :attr:`default_keyframes` under
+        ``settings``."""
+        return OdometryConfig(**{"keyframes": self.default_keyframes, **settings})
 
     @property
     def default_refine(self) -> str:
