@@ -86,7 +86,7 @@ class FrontendOptions:
     def default_keyframes(self) -> KeyframePolicy:
         """The classical front-end picks keyframes by its own tracks; the others take every frame. Skipping a still
         frame (``keyframes=PARALLAX, max_frame_gap=2``: the sequence adjustment places it by PnP) runs the
-        network 2.0× the frames per second on new_tsukuba for the same ATE, but the median flow misses fast
+        network 1.83× the frames per second on new_tsukuba for the same ATE, but the median flow misses fast
         forward motion: kitti_seq1 at every third frame went 0.121 → 23.1 % of the path (README)."""
         return KeyframePolicy.TRACKS if self.kind is Frontend.OPENCV else KeyframePolicy.ALL
 
