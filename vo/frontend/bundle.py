@@ -106,19 +106,22 @@ def triangulate_tracks(K: np.ndarray, T_cam_from_ref: np.ndarray, obs: list[tupl
 def tracks_of(tracks: Tracks, frame_ids: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every track seen in ``frame_ids``, as ``(views (m,) — places in frame_ids, pixels (m, 2))``, in the order of
     their first observation."""
+    return identified_tracks_of(tracks, frame_ids)[1]
+
+
+def identified_tracks_of(tracks: Tracks, frame_ids: list[int]) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """:func:`tracks_of` with the tracks' ids ``(L,)``."""
     obs = [tracks.observations(i) for i in frame_ids]
-    if not obs:
-        return []
-    tid = np.concatenate([t for t, _ in obs])
+    tid = np.concatenate([t for t, _ in obs]) if obs else np.zeros(0, np.int64)
     if not len(tid):
-        return []
+        return tid, []
     pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for _, p in obs])
     view = np.repeat(np.arange(len(frame_ids)), [len(t) for t, _ in obs])
     order = np.argsort(tid, kind="stable")  # by track, each track's views in frame order
     starts = np.flatnonzero(np.r_[True, tid[order][1:] != tid[order][:-1]])
     groups = np.split(order, starts[1:])
     groups.sort(key=lambda g: g[0])  # the order of the first observation (a stable sort keeps the ties' order)
-    return [(view[g], pts[g]) for g in groups]
+    return tid[[g[0] for g in groups]], [(view[g], pts[g]) for g in groups]
 
 
 def bundle_adjust(K: np.ndarray, T_init: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]], gauge: Gauge,
@@ -389,8 +392,7 @@ class SequenceAdjuster:
         tracks, too few landmarks or an indeterminate system give the trajectory (or that piece) back unchanged
         (``stats["adjusted"]``: the pieces adjusted). ``keyframes``: the frame indices the pose graph posed; the
         others (interpolated) are first placed by PnP on the keyframes' tracks where those contradict them
-        (:func:`place_by_pnp`;
-        ``stats["registered"]``: how many were)."""
+        (:func:`place_by_pnp`; ``stats["registered"]``: how many were)."""
         t0 = time.perf_counter()
         ids = [int(i) for i in frame_indices]
         T = np.array(T_world_from_cam, np.float64)
@@ -515,22 +517,15 @@ def _triangulated_ids(K: np.ndarray, tracks: Tracks, frames: list[int], T_ref_fr
                       cfg: BundleConfig) -> tuple[np.ndarray, np.ndarray]:
     """The tracks seen in at least two of ``frames`` triangulated from their poses ``(V, 4, 4)``: ``(track ids
     (L,), points (L, 3) in the poses' frame)``, those reprojecting within ``cfg.max_init_error_px``."""
-    obs = [tracks.observations(i) for i in frames]
-    tid = np.concatenate([t for t, _ in obs])
-    uniq, counts = np.unique(tid, return_counts=True)
-    keep = uniq[counts >= 2]
-    if not len(keep):
-        return keep, np.zeros((0, 3))
-    per_track: list[tuple[list[int], list[np.ndarray]]] = [([], []) for _ in keep]
-    for v, (t, p) in enumerate(obs):
-        _, kk, kt = np.intersect1d(keep, t, assume_unique=True, return_indices=True)
-        for a, b in zip(kk, kt, strict=True):
-            per_track[a][0].append(v)
-            per_track[a][1].append(p[b])
-    X, worst = triangulate_tracks(K, np.stack([se3_inverse(T_) for T_ in T_ref_from_cam]),
-                                  [(np.array(v), np.array(p)) for v, p in per_track])
+    ids, seen = identified_tracks_of(tracks, frames)
+    two = [k for k, (views, _) in enumerate(seen) if len(views) >= 2]
+    if not two:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    X, worst = triangulate_tracks(K, np.stack([se3_inverse(T_) for T_ in T_ref_from_cam]), [seen[k] for k in two])
+    keep = ids[two]
     good = worst < cfg.max_init_error_px
-    return keep[good], X[good]
+    order = np.argsort(keep[good])  # sorted ids, for np.intersect1d
+    return keep[good][order], X[good][order]
 
 
 def _covering(tracks: list[tuple[np.ndarray, np.ndarray]], worst: np.ndarray, good: np.ndarray, n_views: int,
