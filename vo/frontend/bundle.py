@@ -506,8 +506,7 @@ def place_by_pnp(K: np.ndarray, size: tuple[int, int], tracks: Tracks, ids: list
 
 def _median_reprojection(K: np.ndarray, T_ref_from_cam: np.ndarray, X: np.ndarray, px: np.ndarray) -> float:
     """Median reprojection error (px) of points ``X`` (L, 3) seen at ``px`` (L, 2); inf behind the camera."""
-    T = se3_inverse(T_ref_from_cam)
-    x = (X @ T[:3, :3].T + T[:3, 3]) @ np.asarray(K).T
+    x = camera_points(T_ref_from_cam[None], X, np.zeros(len(X), np.int64), np.arange(len(X)))[0] @ np.asarray(K).T
     with np.errstate(divide="ignore", invalid="ignore"):
         err = np.where(x[:, 2] > 0, np.linalg.norm(x[:, :2] / x[:, 2:] - px, axis=1), np.inf)
     return float(np.median(err))
